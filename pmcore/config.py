@@ -1,0 +1,442 @@
+"""Typed configuration: frozen dataclasses loaded from TOML presets in `configs/`.
+
+A preset is a TOML file with the sections `[data]`, `[model]`, `[llm]`, `[train]`, `[eval]` and
+the optional top-level keys `name` and `description`. Every key is optional (the defaults are the
+upstream PanguMotion values); an unknown key or a value of the wrong type is rejected with an
+error that names the file, the key and the valid keys.
+
+Overrides: `--set section.key=value`, where value is a TOML literal (`3`, `1e-4`, `true`,
+`[25, 24]`, `"pangu"`); a bare word is taken as a string.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ConfigError", "DataConfig", "ModelConfig", "LLMConfig", "TrainConfig", "EvalConfig",
+    "Config", "load_config", "apply_overrides", "config_from_dict", "config_to_dict",
+    "preset_path", "list_presets", "CONFIG_DIR",
+]
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+class ConfigError(ValueError):
+    """A preset or override that does not fit the schema."""
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Data pipeline settings (UPSTREAM_SPEC A).
+
+    Attributes:
+      history_steps: T, history steps per sub-scene (30 continuous, 50 independent).
+      future_steps: F, prediction horizon in steps (60 = 6 s).
+      split_points: sub-scene split points s; the current step of a sub-scene is s - 1.
+      observed_steps: steps observed in the AV2 scenario (test split holds only these).
+      total_steps: time slots per scenario (observed + future).
+      step_seconds: sampling period.
+      lane_points: P, centreline points per lane segment (compute_midpoint_line).
+      agent_radius: candidate agents must be within this distance of the focal agent (m).
+      lane_box: half-size of the axis-aligned box that keeps lane points (m).
+      outlier_distance: agents farther than this from every kept lane point are dropped (m).
+      agent_bucket: padded agent count N is rounded up to a multiple of this.
+      lane_bucket: padded lane count M is rounded up to a multiple of this.
+      batch_size: per-process batch size for training.
+      num_workers: background loader threads.
+      prefetch: batches prepared ahead of the consumer.
+    """
+
+    history_steps: int = 30
+    future_steps: int = 60
+    split_points: tuple[int, ...] = (30, 40, 50)
+    observed_steps: int = 50
+    total_steps: int = 110
+    step_seconds: float = 0.1
+    lane_points: int = 20
+    agent_radius: float = 150.0
+    lane_box: float = 150.0
+    outlier_distance: float = 5.0
+    agent_bucket: int = 8
+    lane_bucket: int = 16
+    batch_size: int = 32
+    num_workers: int = 2
+    prefetch: int = 2
+
+    def __post_init__(self):
+        if not self.split_points:
+            raise ConfigError("data.split_points must not be empty")
+        if list(self.split_points) != sorted(self.split_points):
+            raise ConfigError(f"data.split_points must be increasing, got {list(self.split_points)}")
+        if self.split_points[-1] != self.observed_steps:
+            raise ConfigError(
+                f"data.split_points must end at data.observed_steps={self.observed_steps}, "
+                f"got {list(self.split_points)}")
+        if self.history_steps > self.split_points[0]:
+            raise ConfigError(
+                f"data.history_steps={self.history_steps} exceeds the first split point "
+                f"{self.split_points[0]}")
+        if self.split_points[-1] + self.future_steps > self.total_steps:
+            raise ConfigError("data.split_points[-1] + data.future_steps exceeds data.total_steps")
+        for name in ("agent_bucket", "lane_bucket", "batch_size", "lane_points", "history_steps"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"data.{name} must be >= 1")
+
+    @property
+    def num_frames(self) -> int:
+        """G, the number of sub-scenes per scenario."""
+        return len(self.split_points)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """Network settings (UPSTREAM_SPEC B).
+
+    Attributes:
+      embed_dim: D, token width.
+      num_heads: heads of encoder and interaction attention.
+      mlp_ratio: MLP hidden = mlp_ratio * D in encoder and interaction blocks.
+      encoder_depth: number of encoder blocks after token assembly.
+      num_modes: K, predicted modes.
+      drop_path: maximum drop-path rate (linspace over blocks).
+      dropout: MLP / projection dropout.
+      attn_dropout: dropout on attention probabilities.
+      attention_bias: q/k/v/out biases in encoder and interaction attention (RealMotion: true,
+        RealMotionPanGu: false). The agent encoder's attention always has biases.
+      agent_attention: "neighborhood" (NATTEN window rule as a banded mask) or "full".
+      agent_dims, agent_depths, agent_heads, agent_kernels: the agent encoder pyramid.
+      agent_mlp_ratio: MLP ratio in the agent encoder.
+      agent_drop_path: maximum drop-path rate in the agent encoder.
+      agent_in_chans: agent encoder input channels [dx, dy, dspeed, valid].
+      lane_in_chans: lane encoder input channels [x - cx, y - cy, valid].
+      num_actor_types: rows of actor_type_embed (combined AV2 type).
+      scene_stream: the scene context stream (SC).
+      trajectory_stream: the agent trajectory stream (AT).
+      interaction_blocks: blocks per InteractionModule.
+      pose_frequencies: NeRF frequencies 2^0 .. 2^(n-1) in the stream pose encoding.
+      pose_dim: size of the pose vector [dt, dtheta, dx, dy].
+      ln_eps: LayerNorm epsilon.
+      bn_momentum: BatchNorm momentum in the torch convention (new = (1-m) old + m batch).
+      bn_eps: BatchNorm epsilon.
+    """
+
+    embed_dim: int = 128
+    num_heads: int = 8
+    mlp_ratio: float = 4.0
+    encoder_depth: int = 4
+    num_modes: int = 6
+    drop_path: float = 0.2
+    dropout: float = 0.2
+    attn_dropout: float = 0.2
+    attention_bias: bool = False
+    agent_attention: str = "full"
+    agent_dims: tuple[int, ...] = (32, 64, 128)
+    agent_depths: tuple[int, ...] = (2, 2, 2)
+    agent_heads: tuple[int, ...] = (2, 4, 8)
+    agent_kernels: tuple[int, ...] = (3, 3, 5)
+    agent_mlp_ratio: float = 3.0
+    agent_drop_path: float = 0.2
+    agent_in_chans: int = 4
+    lane_in_chans: int = 3
+    num_actor_types: int = 4
+    scene_stream: bool = True
+    trajectory_stream: bool = False
+    interaction_blocks: int = 2
+    pose_frequencies: int = 6
+    pose_dim: int = 4
+    ln_eps: float = 1e-5
+    bn_momentum: float = 0.1
+    bn_eps: float = 1e-5
+
+    def __post_init__(self):
+        if self.agent_attention not in ("neighborhood", "full"):
+            raise ConfigError(
+                f"model.agent_attention must be 'neighborhood' or 'full', got {self.agent_attention!r}")
+        n = len(self.agent_dims)
+        for name in ("agent_depths", "agent_heads", "agent_kernels"):
+            if len(getattr(self, name)) != n:
+                raise ConfigError(f"model.{name} must have {n} entries like model.agent_dims")
+        if self.agent_dims[-1] != self.embed_dim:
+            raise ConfigError("model.agent_dims[-1] must equal model.embed_dim")
+        if self.embed_dim % self.num_heads:
+            raise ConfigError("model.embed_dim must be divisible by model.num_heads")
+        if self.trajectory_stream and not self.scene_stream:
+            # Upstream computes the trajectory stream's memory pose with the scene stream's
+            # memory; both streams read the same memory, so AT alone is allowed.
+            pass
+
+
+@dataclasses.dataclass(frozen=True)
+class LLMConfig:
+    """The frozen language-model block (PANGU_LAYER.md 2.6, 4).
+
+    Attributes:
+      kind: "none", "pangu" or "llama".
+      layers: source layer indices, in order (e.g. [25] or [23, 24, 25]).
+      weights: path of a converted weights file (`parity convert pangu|llama`), or "random".
+      allow_random: must be true for weights = "random" (the result is not PanguMotion).
+      compute_dtype: "float32" (the paper) or "bfloat16" (speed option).
+      hidden_size, intermediate_size, num_heads, num_kv_heads, head_dim: layer shape.
+      bias: biases on q/k/v/o projections (Pangu: true; LLaMA: false).
+      rms_eps: RMSNorm epsilon (Pangu 1e-5, LLaMA 1e-6).
+      num_source_layers: layers of the source model (layer indices must be below this).
+      pack_tokens: compute only valid tokens (packed) instead of the padded grid.
+    """
+
+    kind: str = "pangu"
+    layers: tuple[int, ...] = (25,)
+    weights: str = ""
+    allow_random: bool = False
+    compute_dtype: str = "float32"
+    hidden_size: int = 1536
+    intermediate_size: int = 6144
+    num_heads: int = 12
+    num_kv_heads: int = 6
+    head_dim: int = 128
+    bias: bool = True
+    rms_eps: float = 1e-5
+    num_source_layers: int = 26
+    pack_tokens: bool = False
+
+    def __post_init__(self):
+        if self.kind not in ("none", "pangu", "llama"):
+            raise ConfigError(f"llm.kind must be 'none', 'pangu' or 'llama', got {self.kind!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ConfigError(
+                f"llm.compute_dtype must be 'float32' or 'bfloat16', got {self.compute_dtype!r}")
+        if self.kind != "none":
+            if not self.layers:
+                raise ConfigError("llm.layers must list at least one layer")
+            bad = [i for i in self.layers if not 0 <= i < self.num_source_layers]
+            if bad:
+                raise ConfigError(
+                    f"llm.layers {bad} out of range 0..{self.num_source_layers - 1}")
+            if self.num_heads * self.head_dim != self.hidden_size:
+                raise ConfigError("llm.num_heads * llm.head_dim must equal llm.hidden_size")
+            if self.num_heads % self.num_kv_heads:
+                raise ConfigError("llm.num_heads must be a multiple of llm.num_kv_heads")
+            if self.weights == "random" and not self.allow_random:
+                raise ConfigError(
+                    'llm.weights = "random" needs llm.allow_random = true '
+                    "(random frozen weights are not PanguMotion)")
+
+    @property
+    def enabled(self) -> bool:
+        return self.kind != "none"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimisation settings (UPSTREAM_SPEC D).
+
+    Attributes:
+      epochs: training epochs (the schedule is stepped per epoch).
+      lr, min_lr: peak and final learning rate of the warmup-cosine schedule.
+      warmup_ratio: warmup epochs = round(epochs * warmup_ratio).
+      weight_decay: AdamW decay of Linear/Conv weights (0 for the rest).
+      betas, eps: AdamW moments.
+      grad_clip: global L2 norm clip.
+      seed: initialisation and data-order seed.
+      max_steps: stop after this many steps (0: run all epochs).
+      ckpt_every_steps: checkpoint every N steps (0: only per epoch).
+      keep_best: checkpoints kept by minADE6.
+      log_every: steps between metric log lines.
+      eval_every_epochs: validation every N epochs (0: only at the end).
+    """
+
+    epochs: int = 80
+    lr: float = 1e-3
+    min_lr: float = 1e-5
+    warmup_ratio: float = 0.167
+    weight_decay: float = 0.01
+    betas: tuple[float, ...] = (0.9, 0.999)
+    eps: float = 1e-8
+    grad_clip: float = 5.0
+    seed: int = 2333
+    max_steps: int = 0
+    ckpt_every_steps: int = 0
+    keep_best: int = 10
+    log_every: int = 10
+    eval_every_epochs: int = 1
+
+    def __post_init__(self):
+        if self.epochs < 1:
+            raise ConfigError("train.epochs must be >= 1")
+        if len(self.betas) != 2:
+            raise ConfigError("train.betas must have two entries")
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation settings (UPSTREAM_SPEC E).
+
+    Attributes:
+      batch_size: evaluation batch size.
+      miss_threshold: endpoint error above which a mode misses (m).
+      top_k: the k of minADE@k / minFDE@k.
+      plot_scenes: scenes plotted by eval/predict.
+    """
+
+    batch_size: int = 32
+    miss_threshold: float = 2.0
+    top_k: tuple[int, ...] = (1, 6)
+    plot_scenes: int = 4
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    """A whole preset."""
+
+    name: str = "pangumotion"
+    description: str = ""
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    model: ModelConfig = dataclasses.field(default_factory=ModelConfig)
+    llm: LLMConfig = dataclasses.field(default_factory=LLMConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    eval: EvalConfig = dataclasses.field(default_factory=EvalConfig)
+
+    def __post_init__(self):
+        if max(self.eval.top_k) > self.model.num_modes:
+            raise ConfigError("eval.top_k may not exceed model.num_modes")
+
+    def replace(self, **sections) -> "Config":
+        return dataclasses.replace(self, **sections)
+
+
+_SECTIONS = {"data": DataConfig, "model": ModelConfig, "llm": LLMConfig,
+             "train": TrainConfig, "eval": EvalConfig}
+_TOP = ("name", "description")
+
+
+def _check_value(where: str, key: str, tp: Any, value: Any) -> Any:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        (elem, _) = typing.get_args(tp)
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: {key} must be a list of {elem.__name__}, got {value!r}")
+        return tuple(_check_value(where, f"{key}[{i}]", elem, v) for i, v in enumerate(value))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: {key} must be a bool, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: {key} must be an int, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: {key} must be a float, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: {key} must be a string, got {value!r}")
+        return value
+    raise TypeError(f"unsupported config type {tp}")
+
+
+def _section(where: str, cls, values: dict[str, Any]):
+    hints = typing.get_type_hints(cls)
+    valid = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(values) - set(valid))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {valid}")
+    checked = {k: _check_value(where, k, hints[k], v) for k, v in values.items()}
+    try:
+        return cls(**checked)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def config_from_dict(raw: dict[str, Any], where: str = "<config>") -> Config:
+    """Builds a Config from a nested dict, rejecting unknown sections and keys."""
+    valid = list(_TOP) + list(_SECTIONS)
+    unknown = sorted(set(raw) - set(valid))
+    if unknown:
+        raise ConfigError(f"{where}: unknown section(s) or key(s) {unknown}; valid: {valid}")
+    sections = {}
+    for name, cls in _SECTIONS.items():
+        values = raw.get(name, {})
+        if not isinstance(values, dict):
+            raise ConfigError(f"{where}: [{name}] must be a table")
+        sections[name] = _section(f"{where} [{name}]", cls, values)
+    top = {k: _check_value(where, k, str, raw[k]) for k in _TOP if k in raw}
+    try:
+        return Config(**top, **sections)
+    except ConfigError as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def config_to_dict(cfg: Config) -> dict[str, Any]:
+    """A JSON/TOML-ready nested dict (tuples become lists)."""
+    def plain(v):
+        if isinstance(v, tuple):
+            return [plain(x) for x in v]
+        return v
+    out: dict[str, Any] = {k: getattr(cfg, k) for k in _TOP}
+    for name in _SECTIONS:
+        sec = getattr(cfg, name)
+        out[name] = {f.name: plain(getattr(sec, f.name)) for f in dataclasses.fields(sec)}
+    return out
+
+
+def _parse_literal(text: str) -> Any:
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Applies `section.key=value` overrides to a raw nested dict (returns a copy)."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    for item in overrides or ():
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected section.key=value")
+        path, text = item.split("=", 1)
+        parts = path.strip().split(".")
+        value = _parse_literal(text.strip())
+        if len(parts) == 1 and parts[0] in _TOP:
+            out[parts[0]] = value
+            continue
+        if len(parts) != 2 or parts[0] not in _SECTIONS:
+            raise ConfigError(
+                f"--set {item!r}: expected section.key with section in {list(_SECTIONS)}")
+        sec, key = parts
+        valid = [f.name for f in dataclasses.fields(_SECTIONS[sec])]
+        if key not in valid:
+            raise ConfigError(f"--set {item!r}: unknown key {sec}.{key}; valid keys: {valid}")
+        out.setdefault(sec, {})[key] = value
+    return out
+
+
+def list_presets() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def preset_path(name_or_path: str | Path) -> Path:
+    """A preset name (`pangumotion`) or a path to a TOML file."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        if not p.exists():
+            raise ConfigError(f"config file {p} does not exist")
+        return p
+    cand = CONFIG_DIR / f"{name_or_path}.toml"
+    if not cand.exists():
+        raise ConfigError(f"no preset named {name_or_path!r}; presets: {list_presets()}")
+    return cand
+
+
+def load_config(name_or_path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Loads a preset by name or path, with `section.key=value` overrides."""
+    path = preset_path(name_or_path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{path}: not valid TOML: {e}") from None
+    raw = apply_overrides(raw, overrides)
+    return config_from_dict(raw, where=str(path))
