@@ -148,13 +148,20 @@ def load_llm_weights(path: str | Path, cfg: LLMConfig) -> dict[str, np.ndarray]:
     if meta.get("kind") != "random" and list(layers) != list(cfg.layers):
         raise LLMWeightsError(f"{path}: holds source layers {layers}, config asks for "
                               f"{list(cfg.layers)}")
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="numpy") as f:  # numpy cannot read bf16: check first
+        for k in f.keys():
+            dtype = f.get_slice(k).get_dtype()
+            if dtype != "F32":
+                raise LLMWeightsError(f"{path}: {k} has dtype {dtype}, expected float32 (F32)")
     tensors = load_file(str(path))
     check_llm_tensors(tensors, cfg, str(path))
     return tensors
 
 
 def random_llm_weights(cfg: LLMConfig, seed: int = 0) -> dict[str, np.ndarray]:
-    """Deterministic random weights in the file layout (N(0, 0.02) matrices, zero biases,
+    """Deterministic random weights in the file layout (N(0, 0.02) matrices and biases,
     unit norms), identical for both twins. Not PanguMotion: for tests and demos only."""
     rng = np.random.default_rng(seed)
     out = {}
