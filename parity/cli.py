@@ -1,0 +1,111 @@
+"""`parity`: weight converters and the twin parity check.
+
+    parity convert pangu --hf DIR --layers 25 [--out FILE]
+    parity convert llama (--hf DIR | --meta DIR) --layers 31 [--out FILE]
+    parity convert torch2jax SRC DST        pmtorch checkpoint -> pmjax checkpoint
+    parity convert jax2torch SRC DST        pmjax checkpoint -> pmtorch checkpoint
+    parity convert upstream CKPT DST --config NAME [--framework torch|jax]
+    parity check --config NAME [--weights FILE] [--data DIR | --synthetic N] [--json FILE]
+                 [--direction torch2jax|jax2torch] [--tol tap=value]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main", "build_parser"]
+
+
+def _layers(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.replace(" ", "").split(",") if x]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--layers {text!r}: expected e.g. 25 or 23,24,25") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="parity", description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    conv = sub.add_parser("convert", help="convert weights").add_subparsers(dest="what", required=True)
+    for kind, default in (("pangu", "25"), ("llama", "31")):
+        p = conv.add_parser(kind, help=f"source {kind} checkpoint -> LLM weights file")
+        src = p.add_mutually_exclusive_group(required=True)
+        src.add_argument("--hf", type=Path, help="HF model directory (config.json + weights)")
+        if kind == "llama":
+            src.add_argument("--meta", type=Path, help="Meta directory (params.json + consolidated.00.pth)")
+        p.add_argument("--layers", type=_layers, default=_layers(default),
+                       help=f"source layer indices, comma separated (default {default})")
+        p.add_argument("--out", type=Path, default=None,
+                       help=f"output file (default weights/{kind}_layers_<L>.safetensors)")
+    for what in ("torch2jax", "jax2torch"):
+        p = conv.add_parser(what, help="trained checkpoint between the twins (config and step kept)")
+        p.add_argument("src", type=Path)
+        p.add_argument("dst", type=Path)
+    p = conv.add_parser("upstream", help="upstream Lightning checkpoint -> our checkpoint")
+    p.add_argument("ckpt", type=Path)
+    p.add_argument("dst", type=Path)
+    p.add_argument("--config", required=True, help="preset name or TOML file of the target model")
+    p.add_argument("--set", action="append", default=[], metavar="section.key=value")
+    p.add_argument("--framework", choices=("torch", "jax"), default="torch")
+    c = sub.add_parser("check", help="run both twins on one batch and compare every tap")
+    c.add_argument("--config", required=True)
+    c.add_argument("--set", action="append", default=[], metavar="section.key=value")
+    c.add_argument("--weights", type=Path, default=None, help="pmtorch checkpoint to start from")
+    g = c.add_mutually_exclusive_group()
+    g.add_argument("--data", type=Path, default=None, help="preprocessed .npz directory")
+    g.add_argument("--synthetic", type=int, default=None, metavar="N", help="N synthetic scenarios")
+    c.add_argument("--json", type=Path, default=None, help="write the table as JSON")
+    c.add_argument("--direction", choices=("torch2jax", "jax2torch"), default="torch2jax")
+    c.add_argument("--tol", action="append", default=[], metavar="tap=value")
+    c.add_argument("--seed", type=int, default=0)
+    return ap
+
+
+def _convert(args) -> int:
+    if args.what in ("pangu", "llama"):
+        from parity import hf
+
+        spec = hf.PANGU if args.what == "pangu" else hf.LLAMA
+        out = args.out or Path("weights") / (
+            f"{args.what}_layers_{'_'.join(map(str, args.layers))}.safetensors")
+        if getattr(args, "meta", None) is not None:
+            path = hf.convert_meta(args.meta, args.layers, out, spec)
+        else:
+            path = hf.convert_hf(args.hf, args.layers, out, spec)
+        print(f"wrote {path} ({args.what} layers {args.layers})")
+        return 0
+    if args.what in ("torch2jax", "jax2torch"):
+        from parity import twins
+
+        path = (twins.torch_ckpt_to_jax if args.what == "torch2jax" else twins.jax_ckpt_to_torch)(
+            args.src, args.dst)
+        print(f"wrote {path}")
+        return 0
+    from parity import upstream
+
+    path = upstream.convert_checkpoint(args.ckpt, args.dst, args.config, args.set, args.framework)
+    print(f"wrote {path}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from parity.sources import SourceError
+    from pmcore.config import ConfigError
+    from pmcore.llm_weights import LLMWeightsError
+
+    try:
+        if args.cmd == "convert":
+            return _convert(args)
+        from parity import check
+
+        return check.main_check(args)
+    except (SourceError, ConfigError, LLMWeightsError, KeyError, ValueError) as e:
+        print(f"parity: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
