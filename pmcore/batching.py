@@ -1,0 +1,215 @@
+"""Collation to bucketed (G, B, ...) batches, epoch order, sharding and a prefetching loader.
+
+A batch is plain NumPy (contract.BATCH_FIELDS + META_FIELDS), so JAX takes it with jnp.asarray
+and torch with torch.from_numpy; this module imports neither.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from .config import DataConfig
+from .contract import BATCH_FIELDS, META_FIELDS, ContractError, validate_batch
+
+__all__ = ["collate", "bucket", "epoch_order", "shard_indices", "batch_indices",
+           "bucket_shapes", "BatchLoader"]
+
+# Which axis of a BATCH_FIELDS array (after dropping B) is N or M, for padding.
+_PAD_AXIS = {}
+for _k, (_letters, _) in BATCH_FIELDS.items():
+    _ax = [a for a in _letters.split() if a != "B"]
+    _PAD_AXIS[_k] = ("N", _ax.index("N")) if "N" in _ax else (("M", _ax.index("M"))
+                                                               if "M" in _ax else None)
+
+
+def _data_cfg(cfg) -> DataConfig:
+    return getattr(cfg, "data", cfg)
+
+
+def bucket(n: int, multiple: int) -> int:
+    """n rounded up to a multiple of `multiple`, at least one multiple."""
+    return max(1, -(-int(n) // multiple)) * multiple
+
+
+def collate(samples: Sequence[dict], cfg) -> dict:
+    """Samples (G, N_i, ...) -> batch (G, B, N, ...), N and M padded to their buckets.
+
+    N = bucket(max N_i, data.agent_bucket), M = bucket(max M_i, data.lane_bucket); padding is
+    0 / False. META_FIELDS become (B,) unicode arrays.
+    """
+    cfg = _data_cfg(cfg)
+    if not samples:
+        raise ValueError("collate: empty list of samples")
+    keys = [k for k in BATCH_FIELDS if k in samples[0]]
+    for i, s in enumerate(samples):
+        got = [k for k in BATCH_FIELDS if k in s]
+        if got != keys:
+            raise ContractError(f"collate: sample {i} ({s.get('scenario_id')}) has fields "
+                                f"{sorted(set(got) ^ set(keys))} unlike sample 0 (mixing splits"
+                                " with and without targets?)")
+    size = {"N": bucket(max(s["x_valid"].shape[1] for s in samples), cfg.agent_bucket),
+            "M": bucket(max(s["lane_valid"].shape[1] for s in samples), cfg.lane_bucket)}
+    B = len(samples)
+    out = {}
+    for k in keys:
+        first = samples[0][k]
+        pad = _PAD_AXIS[k]
+        shape = list(first.shape)
+        if pad is not None:
+            shape[pad[1]] = size[pad[0]]
+        arr = np.zeros([shape[0], B] + shape[1:], first.dtype)  # (G, B, ...)
+        for b, s in enumerate(samples):
+            v = s[k]
+            if v.shape[0] != shape[0]:
+                raise ContractError(f"collate: {k} of sample {b} has G={v.shape[0]}, "
+                                    f"sample 0 has G={shape[0]}")
+            arr[(slice(None), b) + tuple(slice(0, n) for n in v.shape[1:])] = v
+        out[k] = arr
+    for m in META_FIELDS:
+        out[m] = np.array([str(s[m]) for s in samples])
+    validate_batch(out)
+    return out
+
+
+def epoch_order(n: int, seed: int, epoch: int, shuffle: bool) -> np.ndarray:
+    """(n,) int64: a permutation of range(n) fixed by (seed, epoch), or range(n) unshuffled."""
+    if not shuffle:
+        return np.arange(n, dtype=np.int64)
+    return np.random.default_rng([int(seed), int(epoch)]).permutation(n).astype(np.int64)
+
+
+def shard_indices(order: np.ndarray, rank: int, world: int) -> np.ndarray:
+    """Rank's share of `order`, DistributedSampler-style: pad by wrapping to a multiple of world,
+    then take every world-th item from rank. Every rank gets ceil(n / world) items."""
+    if not 0 <= rank < world:
+        raise ValueError(f"rank {rank} not in 0..{world - 1}")
+    order = np.asarray(order, np.int64)
+    if len(order) == 0:
+        return order
+    total = -(-len(order) // world) * world
+    padded = np.resize(order, total)  # wraps around, repeating as often as needed
+    return padded[rank:total:world]
+
+
+def batch_indices(indices: np.ndarray, batch_size: int, drop_last: bool) -> list[np.ndarray]:
+    """Consecutive chunks of `indices` of batch_size (the last shorter unless drop_last)."""
+    n = len(indices)
+    stop = n - n % batch_size if drop_last else n
+    return [indices[i:i + batch_size] for i in range(0, stop, batch_size)]
+
+
+def bucket_shapes(sizes: np.ndarray, batches: Sequence[np.ndarray], cfg) -> set[tuple[int, int]]:
+    """The set of padded (N, M) shapes that these batches produce, from per-item sizes (len, 2)."""
+    cfg = _data_cfg(cfg)
+    sizes = np.asarray(sizes)
+    out = set()
+    for idx in batches:
+        n, m = sizes[np.asarray(idx)].max(0)
+        out.add((bucket(n, cfg.agent_bucket), bucket(m, cfg.lane_bucket)))
+    return out
+
+
+class _Failure:
+    def __init__(self, exc: BaseException):
+        self.exc = exc
+
+
+_DONE = object()
+
+
+class BatchLoader:
+    """Iterates collated batches of a dataset, epoch by epoch, prefetched in a background thread.
+
+    `loader.epoch(e)` yields the batches of epoch e (order fixed by seed and e; this rank's shard
+    of it); `iter(loader)` uses the epoch set by `set_epoch`. num_workers > 0 builds samples in
+    that many threads and keeps up to `prefetch` batches ready in a bounded queue; an exception
+    in a worker is raised in the consumer. num_workers = 0 works in the caller's thread.
+    """
+
+    def __init__(self, dataset, cfg, batch_size: int | None = None, seed: int = 0,
+                 shuffle: bool = False, drop_last: bool = False, rank: int = 0, world: int = 1,
+                 num_workers: int | None = None, prefetch: int | None = None):
+        self.dataset = dataset
+        self.cfg = _data_cfg(cfg)
+        self.batch_size = int(batch_size or self.cfg.batch_size)
+        self.seed, self.shuffle, self.drop_last = seed, shuffle, drop_last
+        self.rank, self.world = rank, world
+        self.num_workers = self.cfg.num_workers if num_workers is None else num_workers
+        self.prefetch = max(1, self.cfg.prefetch if prefetch is None else prefetch)
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
+        shard_indices(np.zeros(0), rank, world)  # checks rank / world
+        self._epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self._epoch = int(epoch)
+
+    def indices(self, epoch: int) -> list[np.ndarray]:
+        """This rank's batches of dataset indices for an epoch."""
+        order = epoch_order(len(self.dataset), self.seed, epoch, self.shuffle)
+        return batch_indices(shard_indices(order, self.rank, self.world), self.batch_size,
+                             self.drop_last)
+
+    def __len__(self) -> int:
+        per_rank = -(-len(self.dataset) // self.world)
+        return per_rank // self.batch_size if self.drop_last else -(-per_rank // self.batch_size)
+
+    def bucket_shapes(self, epoch: int, exact: bool = True) -> set[tuple[int, int]]:
+        """Padded (N, M) shapes of an epoch (dataset.sizes(exact) per item)."""
+        return bucket_shapes(self.dataset.sizes(exact=exact), self.indices(epoch), self.cfg)
+
+    def __iter__(self) -> Iterator[dict]:
+        return self.epoch(self._epoch)
+
+    def _make(self, idx: np.ndarray, pool) -> dict:
+        items = [int(i) for i in idx]
+        samples = list(pool.map(self.dataset.__getitem__, items)) if pool else \
+            [self.dataset[i] for i in items]
+        return collate(samples, self.cfg)
+
+    def epoch(self, epoch: int) -> Iterator[dict]:
+        batches = self.indices(epoch)
+        if self.num_workers <= 0:
+            for idx in batches:
+                yield self._make(idx, None)
+            return
+        q: queue.Queue = queue.Queue(maxsize=self.prefetch)
+        stop = threading.Event()
+
+        def put(item) -> bool:
+            while not stop.is_set():
+                try:
+                    q.put(item, timeout=0.1)
+                    return True
+                except queue.Full:
+                    pass
+            return False
+
+        def produce():
+            try:
+                with ThreadPoolExecutor(self.num_workers) as pool:
+                    for idx in batches:
+                        if stop.is_set() or not put(self._make(idx, pool)):
+                            return
+                put(_DONE)
+            except BaseException as e:  # handed to the consumer
+                put(_Failure(e))
+
+        thread = threading.Thread(target=produce, name="BatchLoader", daemon=True)
+        thread.start()
+        try:
+            while True:
+                item = q.get()
+                if item is _DONE:
+                    return
+                if isinstance(item, _Failure):
+                    raise item.exc
+                yield item
+        finally:
+            stop.set()
+            thread.join(timeout=10)
