@@ -1,0 +1,106 @@
+"""Device selection: the only file that knows about Ascend NPU and CUDA.
+
+`select_device("auto" | "npu" | "cuda" | "cpu") -> (torch.device, message)`; auto tries npu,
+then cuda, then cpu and says which it took and why. `distributed_backend(device)` gives the
+torch.distributed backend (hccl / nccl / gloo). `llm_autocast(device, dtype)` is the optional
+bfloat16 autocast context for the frozen LLM block.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import torch
+
+__all__ = ["DeviceError", "npu_status", "select_device", "distributed_backend", "llm_autocast",
+           "device_for_rank"]
+
+_NPU_FIX = ("install torch-npu matching torch 2.13 (`pip install 'pangumotion[npu]'`) and source "
+            "the CANN toolkit (`source /usr/local/Ascend/ascend-toolkit/set_env.sh`), or pass "
+            "--device cpu / --device cuda")
+
+_npu_cache: tuple[bool, str] | None = None
+
+
+class DeviceError(RuntimeError):
+    """A requested device that this machine cannot provide."""
+
+
+def npu_status() -> tuple[bool, str]:
+    """(available, reason). Imports torch_npu lazily, inside a guard; the result is cached."""
+    global _npu_cache
+    if _npu_cache is not None:
+        return _npu_cache
+    try:
+        import torch_npu  # noqa: F401  (registers torch.npu)
+    except ImportError as e:
+        _npu_cache = (False, f"torch_npu is not importable ({e})")
+        return _npu_cache
+    except Exception as e:  # a broken CANN install raises all sorts of errors on import
+        _npu_cache = (False, f"torch_npu failed to import ({type(e).__name__}: {e})")
+        return _npu_cache
+    try:
+        ok = bool(torch.npu.is_available()) and torch.npu.device_count() > 0
+    except Exception as e:
+        _npu_cache = (False, f"torch.npu.is_available() failed ({type(e).__name__}: {e})")
+        return _npu_cache
+    _npu_cache = (ok, "torch_npu loaded" if ok else "torch_npu loaded but no NPU is visible")
+    return _npu_cache
+
+
+def device_for_rank(kind: str, local_rank: int) -> torch.device:
+    """The device of one process: `kind:local_rank` for accelerators, cpu otherwise."""
+    if kind in ("npu", "cuda"):
+        return torch.device(kind, local_rank)
+    return torch.device("cpu")
+
+
+def select_device(request: str = "auto", local_rank: int | None = None) -> tuple[torch.device, str]:
+    """The torch.device for `request` and a one-line message saying what was chosen and why.
+
+    Raises DeviceError (naming the fix) when an explicitly requested device is absent.
+    """
+    if local_rank is None:
+        local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    request = request.lower()
+    if request not in ("auto", "npu", "cuda", "cpu"):
+        raise DeviceError(f"--device {request!r}: expected auto, npu, cuda or cpu")
+    if request == "cpu":
+        return torch.device("cpu"), "device: cpu (requested)"
+    if request == "npu":
+        ok, why = npu_status()
+        if not ok:
+            raise DeviceError(f"--device npu: no usable Ascend NPU: {why}. Fix: {_NPU_FIX}")
+        torch.npu.set_device(local_rank)
+        return torch.device("npu", local_rank), f"device: npu:{local_rank} (requested; {why})"
+    if request == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceError("--device cuda: torch.cuda.is_available() is False (CPU-only torch "
+                              "build or no visible GPU); pass --device cpu or --device npu")
+        torch.cuda.set_device(local_rank)
+        return torch.device("cuda", local_rank), f"device: cuda:{local_rank} (requested)"
+    ok, why = npu_status()
+    if ok:
+        torch.npu.set_device(local_rank)
+        return torch.device("npu", local_rank), f"device: npu:{local_rank} (auto; {why})"
+    if torch.cuda.is_available():
+        torch.cuda.set_device(local_rank)
+        return (torch.device("cuda", local_rank),
+                f"device: cuda:{local_rank} (auto; no NPU: {why})")
+    return torch.device("cpu"), f"device: cpu (auto; no NPU: {why}; no CUDA)"
+
+
+def distributed_backend(device: torch.device | str) -> str:
+    """hccl on NPU, nccl on CUDA, gloo on CPU."""
+    kind = torch.device(device).type
+    return {"npu": "hccl", "cuda": "nccl"}.get(kind, "gloo")
+
+
+def llm_autocast(device: torch.device | str, dtype: str = "float32"):
+    """The context the frozen LLM block runs in: a no-op for float32, bf16 autocast otherwise."""
+    if dtype == "float32":
+        return contextlib.nullcontext()
+    if dtype != "bfloat16":
+        raise ValueError(f"llm.compute_dtype must be float32 or bfloat16, got {dtype!r}")
+    return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)

@@ -1,0 +1,49 @@
+"""Lane encoder: a PointNet over the P centreline points (UPSTREAM_SPEC B.3).
+
+Input (n, P, C_in) with channels [x - cx, y - cy, valid]; output (n, D). n = B*M lane rows,
+padded lanes included (they count toward the BatchNorm statistics, as upstream).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pmcore.config import ModelConfig
+
+from .layers import BatchNorm
+
+__all__ = ["PointMlp", "LaneEncoder"]
+
+
+class PointMlp(nn.Module):
+    """fc1 -> BatchNorm over all n*P points -> ReLU -> fc2, per point: (n, P, I) -> (n, P, O)."""
+
+    def __init__(self, c_in: int, hidden: int, c_out: int, momentum: float, eps: float):
+        super().__init__()
+        self.fc1 = nn.Linear(c_in, hidden)
+        self.norm = BatchNorm(hidden, eps=eps, momentum=momentum)
+        self.fc2 = nn.Linear(hidden, c_out)
+
+    def forward(self, x):
+        n, p, _ = x.shape
+        h = self.fc1(x).reshape(n * p, -1)                          # (n*P, hidden)
+        h = F.relu(self.norm(h)).reshape(n, p, -1)                  # (n, P, hidden)
+        return self.fc2(h)
+
+
+class LaneEncoder(nn.Module):
+    """lane_embed: first_conv, max-pool, [global, per-point] concat, second_conv, max-pool."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        m, e = cfg.bn_momentum, cfg.bn_eps
+        self.first_conv = PointMlp(cfg.lane_in_chans, 128, 256, m, e)
+        self.second_conv = PointMlp(512, 256, cfg.embed_dim, m, e)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        h = self.first_conv(x)                                      # (n, P, 256)
+        g = h.max(dim=1, keepdim=True).values.expand_as(h)          # (n, P, 256)
+        h = self.second_conv(torch.cat([g, h], dim=-1))             # (n, P, D)
+        return h.max(dim=1).values                                  # (n, D)

@@ -1,0 +1,161 @@
+"""Shared building blocks (docs/ARCHITECTURE.md "Shared building blocks").
+
+Shape letters: B batch (or any leading rows), Sq query tokens, Sk key tokens, C channels.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+__all__ = ["drop_path", "Mlp", "Attention", "Block", "BatchNorm", "set_sync_batchnorm"]
+
+
+def drop_path(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Per-sample stochastic depth over axis 0, scaled by 1/keep (identity unless training)."""
+    if p == 0.0 or not training:
+        return x
+    keep = 1.0 - p
+    mask = x.new_empty((x.shape[0],) + (1,) * (x.ndim - 1)).bernoulli_(keep)
+    return x * mask / keep
+
+
+class Mlp(nn.Module):
+    """fc1 -> act -> dropout -> fc2 -> dropout (one dropout used twice); exact (erf) GELU."""
+
+    def __init__(self, in_features: int, hidden: int, out_features: int | None = None,
+                 act: str = "gelu", drop: float = 0.0):
+        super().__init__()
+        self.fc1 = nn.Linear(in_features, hidden)
+        self.fc2 = nn.Linear(hidden, out_features or in_features)
+        if act not in ("gelu", "relu"):
+            raise ValueError(f"Mlp act must be gelu or relu, got {act!r}")
+        self.act = act
+        self.drop = drop
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.fc1(x)
+        x = F.gelu(x) if self.act == "gelu" else F.relu(x)
+        x = F.dropout(x, self.drop, self.training)
+        x = self.fc2(x)
+        return F.dropout(x, self.drop, self.training)
+
+
+class Attention(nn.Module):
+    """Multi-head (grouped-query) attention with separate q/k/v/out projections.
+
+    `attn(x (B, Sq, C), kv (B, Sk, C) = x, kv_valid (B, Sk) bool, mask (Sq, Sk) | (B, Sq, Sk)
+    bool) -> (B, Sq, C)`. True in kv_valid / mask means "may attend". Scores are scaled by
+    head_dim^-0.5, masked with -inf, soft-maxed in float32; a query row with no allowed key
+    gets zero attention output (then out_proj). KV head g serves query heads g*r .. g*r+r-1.
+    """
+
+    def __init__(self, dim: int, num_heads: int, num_kv_heads: int | None = None,
+                 bias: bool = True, head_dim: int | None = None, attn_drop: float = 0.0,
+                 proj_drop: float = 0.0):
+        super().__init__()
+        self.num_heads = num_heads
+        self.num_kv_heads = num_kv_heads or num_heads
+        if num_heads % self.num_kv_heads:
+            raise ValueError(f"num_heads {num_heads} not a multiple of {self.num_kv_heads}")
+        self.head_dim = head_dim or dim // num_heads
+        self.scale = self.head_dim ** -0.5
+        self.q_proj = nn.Linear(dim, num_heads * self.head_dim, bias=bias)
+        self.k_proj = nn.Linear(dim, self.num_kv_heads * self.head_dim, bias=bias)
+        self.v_proj = nn.Linear(dim, self.num_kv_heads * self.head_dim, bias=bias)
+        self.out_proj = nn.Linear(num_heads * self.head_dim, dim, bias=bias)
+        self.attn_drop = attn_drop
+        self.proj_drop = proj_drop
+
+    def forward(self, x, kv=None, kv_valid=None, mask=None):
+        kv = x if kv is None else kv
+        b, sq, _ = x.shape
+        sk = kv.shape[1]
+        hq, hkv, dh = self.num_heads, self.num_kv_heads, self.head_dim
+        q = self.q_proj(x).view(b, sq, hq, dh).transpose(1, 2)      # (B, Hq, Sq, Dh)
+        k = self.k_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)    # (B, Hkv, Sk, Dh)
+        v = self.v_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)
+        if hkv != hq:
+            k = k.repeat_interleave(hq // hkv, dim=1)                # (B, Hq, Sk, Dh)
+            v = v.repeat_interleave(hq // hkv, dim=1)
+        scores = torch.matmul(q, k.transpose(-1, -2)) * self.scale  # (B, Hq, Sq, Sk)
+        allowed = None
+        if kv_valid is not None:
+            allowed = kv_valid[:, None, None, :]                    # (B, 1, 1, Sk)
+        if mask is not None:
+            m = mask[None, None] if mask.ndim == 2 else mask[:, None]  # (B|1, 1, Sq, Sk)
+            allowed = m if allowed is None else allowed & m
+        if allowed is not None:
+            allowed = allowed.expand(b, 1, sq, sk)
+            any_key = allowed.any(-1, keepdim=True)                 # (B, 1, Sq, 1)
+            scores = scores.masked_fill(~allowed, float("-inf"))
+            scores = scores.masked_fill(~any_key, 0.0)              # no NaN in empty rows
+        probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)
+        if allowed is not None:
+            probs = probs * any_key.to(probs.dtype)
+        probs = F.dropout(probs, self.attn_drop, self.training)
+        out = torch.matmul(probs, v)                                # (B, Hq, Sq, Dh)
+        out = out.transpose(1, 2).reshape(b, sq, hq * dh)           # (B, Sq, Hq*Dh)
+        return F.dropout(self.out_proj(out), self.proj_drop, self.training)
+
+
+class Block(nn.Module):
+    """Pre-norm transformer block: x + dp(attn(norm1 x)), then x + dp(mlp(norm2 x))."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, bias: bool = True,
+                 drop: float = 0.0, attn_drop: float = 0.0, drop_path: float = 0.0,
+                 ln_eps: float = 1e-5, proj_drop: float = 0.0):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(dim, eps=ln_eps)
+        self.attn = Attention(dim, num_heads, bias=bias, attn_drop=attn_drop, proj_drop=proj_drop)
+        self.norm2 = nn.LayerNorm(dim, eps=ln_eps)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio), dim, drop=drop)
+        self.drop_path = drop_path
+
+    def forward(self, x, kv_valid=None, mask=None):
+        x = x + drop_path(self.attn(self.norm1(x), kv_valid=kv_valid, mask=mask),
+                          self.drop_path, self.training)
+        return x + drop_path(self.mlp(self.norm2(x)), self.drop_path, self.training)
+
+
+class BatchNorm(nn.BatchNorm1d):
+    """torch BatchNorm1d over (n, C) rows, optionally synchronised across processes.
+
+    With `sync = True` and torch.distributed initialised, training statistics are global: the
+    mean and the (biased, two-pass) variance over every process's rows, through autograd-aware
+    all-reduces, so that it runs on any backend (gloo included, unlike nn.SyncBatchNorm).
+    running_var is updated with the unbiased global variance, as torch does.
+    """
+
+    sync: bool = False
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        import torch.distributed as dist
+
+        if not (self.sync and self.training and dist.is_available() and dist.is_initialized()):
+            return super().forward(x)
+        from torch.distributed.nn.functional import all_reduce
+
+        n = torch.tensor([float(x.shape[0])], device=x.device, dtype=x.dtype)
+        stats = all_reduce(torch.cat([x.sum(0), n]))                # (C + 1,)
+        count = stats[-1].detach()
+        mean = stats[:-1] / count                                   # (C,)
+        var = all_reduce(((x - mean) ** 2).sum(0)) / count          # biased, (C,)
+        with torch.no_grad():
+            m = self.momentum
+            self.running_mean.mul_(1 - m).add_(m * mean.detach())
+            self.running_var.mul_(1 - m).add_(m * var.detach() * count / (count - 1))
+            self.num_batches_tracked.add_(1)
+        y = (x - mean) * torch.rsqrt(var + self.eps)
+        return y * self.weight + self.bias
+
+
+def set_sync_batchnorm(model: nn.Module, sync: bool = True) -> int:
+    """Switches every BatchNorm of `model` to synchronised statistics; returns how many."""
+    n = 0
+    for m in model.modules():
+        if isinstance(m, BatchNorm):
+            m.sync = sync
+            n += 1
+    return n

@@ -1,0 +1,233 @@
+"""PanguMotion: the whole network for one sub-scene (docs/ARCHITECTURE.md "Forward").
+
+`model(frame, memory=None, taps=False) -> (outputs, new_memory)`. `frame` is the per-frame
+dict of `pmcore.contract.frame` (numpy or torch). Shape letters: B batch, N agents, M lanes,
+P lane points, T history, F future, K modes, D width, S = N + M tokens, H LLM hidden.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from pmcore.config import Config
+from pmcore.llm_weights import resolve_llm_weights
+
+from .agent_encoder import AgentEncoder
+from .decoder import DensePredictor, MultimodalDecoder, PredictionHead
+from .device import llm_autocast
+from .init import init_weights
+from .lane_encoder import LaneEncoder
+from .layers import Block, Mlp
+from .llm import LLMStack
+from .stream import InteractionModule
+
+__all__ = ["PanguMotion", "build_model", "to_tensors", "rotation"]
+
+INPUT_FIELDS = ("x_positions_diff", "x_velocity_diff", "x_angles", "x_valid", "x_key_valid",
+                "x_centers", "x_type", "lane_positions", "lane_centers", "lane_angles",
+                "lane_valid", "lane_key_valid", "origin", "theta", "timestamp")
+
+
+def to_tensors(frame: dict, device=None) -> dict[str, torch.Tensor]:
+    """Numeric arrays of a frame as torch tensors on `device` (strings are dropped)."""
+    out = {}
+    for k, v in frame.items():
+        if isinstance(v, np.ndarray) and v.dtype.kind in "US":
+            continue
+        if isinstance(v, (str, list, tuple)):
+            continue
+        t = v if torch.is_tensor(v) else torch.from_numpy(np.ascontiguousarray(v))
+        out[k] = t.to(device) if device is not None else t
+    return out
+
+
+def rotation(theta: torch.Tensor) -> torch.Tensor:
+    """(B,) -> (B, 2, 2) R = [[cos, -sin], [sin, cos]]; local = (p - origin) @ R."""
+    c, s = torch.cos(theta), torch.sin(theta)
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
+def _wrap(a: torch.Tensor) -> torch.Tensor:
+    return torch.remainder(a + math.pi, 2 * math.pi) - math.pi
+
+
+class PanguMotion(nn.Module):
+    """The module tree of docs/ARCHITECTURE.md. Build through `build_model` (init + weights)."""
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        m, D = cfg.model, cfg.model.embed_dim
+        F_ = cfg.data.future_steps
+        self.hist_embed = AgentEncoder(m)
+        self.lane_embed = LaneEncoder(m)
+        self.pos_embed = Mlp(4, D, D)
+        self.actor_type_embed = nn.Parameter(torch.zeros(m.num_actor_types, D))
+        self.lane_type_embed = nn.Parameter(torch.zeros(1, 1, D))
+        if m.scene_stream:
+            self.scene_interact = InteractionModule(m)
+        rates = np.linspace(0, m.drop_path, m.encoder_depth).tolist()
+        self.blocks = nn.ModuleList(
+            Block(D, m.num_heads, m.mlp_ratio, bias=m.attention_bias, drop=m.dropout,
+                  attn_drop=m.attn_dropout, drop_path=rates[i], ln_eps=m.ln_eps)
+            for i in range(m.encoder_depth))
+        self.norm = nn.LayerNorm(D, eps=m.ln_eps)
+        if cfg.llm.enabled:
+            H = cfg.llm.hidden_size
+            self.llm_in = nn.Linear(D, H, bias=False)
+            self.llm = LLMStack(cfg.llm)
+            self.llm_out = nn.Linear(H, D, bias=False)
+            self.post_norm = nn.LayerNorm(D, eps=m.ln_eps)
+        self.decoder = MultimodalDecoder(D, m.num_modes, F_)
+        self.dense_predictor = DensePredictor(D, F_)
+        if m.trajectory_stream:
+            self.traj_interact = InteractionModule(m)
+            self.traj_embed = Mlp(F_ * 2, D, D)
+            self.stream_loc = PredictionHead(D, F_ * 2)
+        self.llm_sha256 = ""
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.cfg.llm.enabled:
+            self.llm.train(False)
+        return self
+
+    def frozen_parameters(self):
+        return [p for p in self.parameters() if not p.requires_grad]
+
+    def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
+                taps: bool = False):
+        if train is not None:
+            self.train(train)
+        dev = self.actor_type_embed.device
+        f = to_tensors(frame, dev)
+        missing = [k for k in INPUT_FIELDS if k not in f]
+        if missing:
+            raise KeyError(f"frame is missing fields {missing}")
+        t: dict[str, torch.Tensor] = {}
+        tap = (lambda k, v: t.__setitem__(k, v)) if taps else (lambda k, v: None)
+        cfg = self.cfg
+        B, N, T = f["x_valid"].shape
+        M, P = f["lane_valid"].shape[1:]
+
+        # Agent history (B, N, T, 4) -> (B*N, 4, T) -> (B, N, D), zero for padded agents.
+        x_valid = f["x_valid"].float()
+        hist = torch.cat([f["x_positions_diff"], f["x_velocity_diff"][..., None],
+                          x_valid[..., None]], dim=-1)
+        hist = hist.reshape(B * N, T, -1).transpose(1, 2)
+        a_valid = f["x_key_valid"]
+        actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].float()
+        tap("hist_embed", actor)
+
+        # Lanes (B, M, P, 3) -> (B*M, P, 3) -> (B, M, D); padded lanes are encoded too.
+        l_valid = f["lane_valid"].float()[..., None]
+        lane_in = torch.cat([f["lane_positions"] * l_valid - f["lane_centers"][:, :, None],
+                             l_valid], dim=-1)
+        lane = self.lane_embed(lane_in.reshape(B * M, P, -1)).view(B, M, -1)
+        tap("lane_embed", lane)
+
+        actor = actor + self.actor_type_embed[f["x_type"].long()]
+        lane = lane + self.lane_type_embed
+        ang = torch.cat([f["x_angles"][..., -1], f["lane_angles"]], dim=1)       # (B, S)
+        ctr = torch.cat([f["x_centers"], f["lane_centers"]], dim=1)              # (B, S, 2)
+        pos = self.pos_embed(torch.cat([ctr, torch.cos(ang)[..., None],
+                                        torch.sin(ang)[..., None]], dim=-1))     # (B, S, D)
+        tap("pos_embed", pos)
+        x = torch.cat([actor, lane], dim=1) + pos                                # (B, S, D)
+        tap("tokens", x)
+        key_valid = torch.cat([a_valid, f["lane_key_valid"]], dim=1)             # (B, S)
+        type_mask = torch.cat([torch.ones_like(a_valid), torch.zeros_like(f["lane_key_valid"])],
+                              dim=1)                                             # (B, S)
+        zero_pose = x.new_zeros(B, cfg.model.pose_dim)
+        mem_pose = zero_pose if memory is None else torch.stack([
+            f["timestamp"] - memory["timestamp"], _wrap(f["theta"] - memory["theta"]),
+            f["origin"][:, 0] - memory["origin"][:, 0],
+            f["origin"][:, 1] - memory["origin"][:, 1]], dim=-1)                 # (B, 4)
+
+        if cfg.model.scene_stream:
+            if memory is None:
+                mem_x, mem_valid, mem_type = x, key_valid, type_mask
+            else:
+                mem_x, mem_valid = memory["x_encoder"], memory["x_valid"]
+                mem_type = memory["x_type_mask"]
+            # actors see every valid memory token, lanes only the memory lanes: (B, S, S')
+            mask = mem_valid[:, None, :] & (type_mask[:, :, None] | ~mem_type[:, None, :])
+            new = self.scene_interact(x, mem_x, zero_pose, mem_pose, mask=mask)
+            x = torch.where(key_valid[..., None], new, x)
+            tap("scene_interact", x)
+
+        for i, blk in enumerate(self.blocks):
+            x = blk(x, kv_valid=key_valid)
+            tap(f"blocks.{i}", x)
+        x = self.norm(x)
+        tap("norm", x)
+        if cfg.llm.enabled:
+            h = self.llm_in(x)
+            tap("llm_in", h)
+            with llm_autocast(dev, cfg.llm.compute_dtype):
+                h = self.llm(h, kv_valid=key_valid, taps=t if taps else None)
+            h = h.float()
+            tap("llm", h)
+            h = self.llm_out(h)
+            tap("llm_out", h)
+            x = self.post_norm(h)
+            tap("post_norm", x)
+
+        x_mode, y_hat, pi = self.decoder(x[:, 0])
+        y_hat_others = self.dense_predictor(x[:, 1:N])
+        tap("x_mode", x_mode)
+        tap("y_hat", y_hat)
+        tap("pi", pi)
+        tap("y_hat_others", y_hat_others)
+        rot = rotation(f["theta"])                                               # (B, 2, 2)
+
+        if cfg.model.trajectory_stream and memory is not None:
+            step = cfg.data.step_seconds
+            idx = ((f["timestamp"] - memory["timestamp"]) / step).long() - 1    # (B,), = 9
+            idx = idx.clamp(0, y_hat.shape[2] - 1)
+            glo = memory["glo_y_hat"]                                            # (B, K, F, 2)
+            now = torch.gather(glo, 2, idx[:, None, None, None].expand(-1, glo.shape[1], 1, 2))
+            mem_traj = torch.einsum("bkfi,bij->bkfj", glo - now, rot)            # (B, K, F, 2)
+            K = y_hat.shape[1]
+            cur_add = self.traj_embed(y_hat.detach().reshape(B, K, -1))         # (B, K, D)
+            mem_add = self.traj_embed(mem_traj.reshape(B, K, -1))
+            x_mode = self.traj_interact(x_mode, memory["x_mode"], zero_pose, mem_pose,
+                                        x_add=cur_add, mem_add=mem_add)
+            tap("traj_interact", x_mode)
+            y_hat = y_hat + self.stream_loc(x_mode).view_as(y_hat)
+            tap("y_hat_refined", y_hat)
+
+        new_memory = {
+            "x_encoder": x, "x_valid": key_valid, "x_type_mask": type_mask,
+            "origin": f["origin"], "theta": f["theta"], "timestamp": f["timestamp"],
+            "x_mode": x_mode,
+            "glo_y_hat": torch.einsum("bkfi,bji->bkfj", y_hat.detach(), rot),
+        }
+        outputs = {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
+        if taps:
+            outputs["taps"] = t
+        return outputs, new_memory
+
+
+def build_model(cfg: Config, llm_tensors: dict | None = None, seed: int = 0,
+                device=None) -> PanguMotion:
+    """A PanguMotion with the upstream initialisation (seeded, global RNG untouched) and the
+    frozen block's weights (`llm_tensors` in the pmcore.llm_weights layout, by default
+    `resolve_llm_weights(cfg.llm, seed)`). `model.llm_sha256` records their identity."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        model = PanguMotion(cfg)
+        init_weights(model)
+    if cfg.llm.enabled:
+        sha = "given"
+        if llm_tensors is None:
+            llm_tensors, sha = resolve_llm_weights(cfg.llm, seed)
+        model.llm.load_tensors(llm_tensors)
+        model.llm_sha256 = sha
+    if device is not None:
+        model.to(device)
+    return model
