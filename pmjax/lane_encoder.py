@@ -1,0 +1,45 @@
+"""Lane encoder (UPSTREAM_SPEC B.3): a PointNet over each lane's points.
+
+Shape letters: n = B*M lanes, P points, D = model.embed_dim.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from pmcore.config import ModelConfig
+from pmjax.layers import BatchNorm, linear
+
+__all__ = ["LaneEncoder", "PointMlp"]
+
+
+class PointMlp(nnx.Module):
+    """fc1 -> BatchNorm -> ReLU -> fc2, per point (the upstream k=1 Conv1d stack).
+
+    The k=1 convs keep the torch Conv1d default init U(+-1/sqrt(fan_in)) (B.9).
+    """
+
+    def __init__(self, d_in: int, hidden: int, d_out: int, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.fc1 = linear(d_in, hidden, init="torch", rngs=rngs)
+        self.norm = BatchNorm(hidden, cfg.bn_momentum, cfg.bn_eps)
+        self.fc2 = linear(hidden, d_out, init="torch", rngs=rngs)
+
+    def __call__(self, x, train: bool = False):
+        """x (n, P, d_in) -> (n, P, d_out); BatchNorm statistics over all n*P points."""
+        return self.fc2(jax.nn.relu(self.norm(self.fc1(x), train=train)))
+
+
+class LaneEncoder(nnx.Module):
+    """(n, P, lane_in_chans) -> (n, D)."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.first_conv = PointMlp(cfg.lane_in_chans, 128, 256, cfg, rngs=rngs)
+        self.second_conv = PointMlp(512, 256, cfg.embed_dim, cfg, rngs=rngs)
+
+    def __call__(self, x, train: bool = False):
+        h = self.first_conv(x, train=train)                              # (n, P, 256)
+        g = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)  # (n, P, 256)
+        h = self.second_conv(jnp.concatenate([g, h], axis=-1), train=train)  # (n, P, D)
+        return jnp.max(h, axis=1)                                        # (n, D)

@@ -1,0 +1,229 @@
+"""Shared building blocks (docs/ARCHITECTURE.md "Shared building blocks").
+
+Shape letters: B batch, L sequence, D width, H heads. Dropout and drop-path are active only when
+a PRNG key is passed (the model passes one only with `train=True`); without a key they are the
+identity, so `train=True, key=None` means "batch statistics, no dropout".
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+__all__ = [
+    "Frozen", "split_key", "dropout", "drop_path", "gelu", "linear", "conv1d", "layer_norm",
+    "LayerNorm", "BatchNorm", "Mlp", "Attention", "Block",
+]
+
+
+class Frozen(nnx.Variable):
+    """An array that is part of the model but never trained (the LLM block)."""
+
+
+def split_key(key, n: int) -> list:
+    """n independent keys, or n Nones when `key` is None (dropout off)."""
+    if key is None:
+        return [None] * n
+    return list(jax.random.split(key, n))
+
+
+def dropout(x, rate: float, key):
+    """Inverted dropout; identity when key is None or rate == 0."""
+    if key is None or rate <= 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
+
+
+def drop_path(x, rate: float, key):
+    """Per-sample stochastic depth on axis 0, scaled by 1 / keep; identity without a key."""
+    if key is None or rate <= 0.0:
+        return x
+    keep = jax.random.bernoulli(key, 1.0 - rate, (x.shape[0],) + (1,) * (x.ndim - 1))
+    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
+
+
+def gelu(x):
+    """Exact (erf) GELU, as torch.nn.GELU()."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+def _uniform(bound: float):
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -bound, bound)
+    return init
+
+
+def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
+           rngs: nnx.Rngs) -> nnx.Linear:
+    """nnx.Linear with an upstream initialisation (UPSTREAM_SPEC B.9, C.4).
+
+    init: "xavier" (xavier-uniform kernel, zero bias), "xavier_fused3" (xavier on a fused
+    (3*d_out, d_in) qkv matrix, zero bias), "torch" (torch default: kernel and bias
+    U(+-1/sqrt(d_in))), "torch_zero_bias" (torch-default kernel, zero bias), "zeros".
+    """
+    zeros = nnx.initializers.zeros_init()
+    if init == "xavier":
+        k, b = nnx.initializers.xavier_uniform(), zeros
+    elif init == "xavier_fused3":
+        k, b = _uniform(math.sqrt(6.0 / (d_in + 3 * d_out))), zeros
+    elif init == "torch":
+        k = b = _uniform(1.0 / math.sqrt(d_in))
+    elif init == "torch_zero_bias":
+        k, b = _uniform(1.0 / math.sqrt(d_in)), zeros
+    elif init == "zeros":
+        k = b = zeros
+    else:
+        raise ValueError(f"unknown linear init {init!r}")
+    return nnx.Linear(d_in, d_out, use_bias=bias, kernel_init=k, bias_init=b, rngs=rngs)
+
+
+def conv1d(c_in: int, c_out: int, kernel: int = 3, *, stride: int = 1, padding: int = 1,
+           bias: bool = True, rngs: nnx.Rngs) -> nnx.Conv:
+    """nnx.Conv on (B, L, C) with torch Conv1d default init U(+-1/sqrt(c_in * kernel))."""
+    init = _uniform(1.0 / math.sqrt(c_in * kernel))
+    return nnx.Conv(c_in, c_out, kernel_size=(kernel,), strides=(stride,),
+                    padding=((padding, padding),), use_bias=bias, kernel_init=init,
+                    bias_init=init, rngs=rngs)
+
+
+def layer_norm(x, eps: float):
+    """LayerNorm without affine parameters, two-pass variance."""
+    mean = jnp.mean(x, axis=-1, keepdims=True)
+    var = jnp.mean(jnp.square(x - mean), axis=-1, keepdims=True)
+    return (x - mean) * jax.lax.rsqrt(var + eps)
+
+
+def LayerNorm(dim: int, eps: float, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
+    """nnx.LayerNorm with torch numerics (leaves `scale`, `bias`)."""
+    return nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
+
+
+class BatchNorm(nnx.Module):
+    """BatchNorm with torch semantics over every axis but the last.
+
+    Training: normalise with the biased batch variance, update running stats as
+    `new = (1 - momentum) * old + momentum * batch`, with the unbiased variance for `var`.
+    Eval: normalise with the running stats. Leaves: scale, bias (Param), mean, var (BatchStat).
+    """
+
+    def __init__(self, dim: int, momentum: float, eps: float):
+        self.scale = nnx.Param(jnp.ones((dim,), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
+        self.mean = nnx.BatchStat(jnp.zeros((dim,), jnp.float32))
+        self.var = nnx.BatchStat(jnp.ones((dim,), jnp.float32))
+        self.momentum = momentum
+        self.eps = eps
+
+    def __call__(self, x, train: bool = False):
+        """x (..., C) -> (..., C)."""
+        if train:
+            axes = tuple(range(x.ndim - 1))
+            n = math.prod(x.shape[:-1])
+            mean = jnp.mean(x, axis=axes)
+            var = jnp.mean(jnp.square(x - mean), axis=axes)
+            m = self.momentum
+            unbiased = var * (n / max(n - 1, 1))
+            self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
+            self.var[...] = (1 - m) * self.var[...] + m * jax.lax.stop_gradient(unbiased)
+        else:
+            mean, var = self.mean[...], self.var[...]
+        return (x - mean) * jax.lax.rsqrt(var + self.eps) * self.scale[...] + self.bias[...]
+
+
+class Mlp(nnx.Module):
+    """fc1 -> act -> dropout -> fc2 -> dropout. (..., in) -> (..., out)."""
+
+    def __init__(self, d_in: int, hidden: int, d_out: int, *, act: str = "gelu",
+                 drop: float = 0.0, init: str = "xavier", rngs: nnx.Rngs):
+        self.fc1 = linear(d_in, hidden, init=init, rngs=rngs)
+        self.fc2 = linear(hidden, d_out, init=init, rngs=rngs)
+        self.act = act
+        self.drop = drop
+
+    def __call__(self, x, key=None):
+        k1, k2 = split_key(key, 2)
+        h = self.fc1(x)
+        h = gelu(h) if self.act == "gelu" else jax.nn.relu(h)
+        h = dropout(h, self.drop, k1)
+        return dropout(self.fc2(h), self.drop, k2)
+
+
+class Attention(nnx.Module):
+    """Multi-head attention with separate q/k/v/out projections, boolean masks and GQA.
+
+    `attn(x, kv=None, kv_valid=None, mask=None)`: x (B, Lq, D), kv (B, Lk, D) (default x),
+    kv_valid (B, Lk) True = real key, mask (Lq, Lk) or (B, Lq, Lk) True = may attend.
+    A query row with no allowed key yields zeros. Softmax in float32.
+    qkv_init / out_init: `linear` init names (biases start at zero either way).
+    """
+
+    def __init__(self, dim: int, num_heads: int, num_kv_heads: int | None = None, *,
+                 bias: bool = True, head_dim: int | None = None, attn_drop: float = 0.0,
+                 proj_drop: float = 0.0, qkv_init: str = "xavier", out_init: str = "xavier",
+                 rngs: nnx.Rngs):
+        self.num_heads = num_heads
+        self.num_kv_heads = num_kv_heads or num_heads
+        self.head_dim = head_dim or dim // num_heads
+        if self.num_heads % self.num_kv_heads:
+            raise ValueError(f"num_heads {num_heads} not a multiple of num_kv_heads {num_kv_heads}")
+        q_out, kv_out = self.num_heads * self.head_dim, self.num_kv_heads * self.head_dim
+        zb = {"torch": "torch_zero_bias"}.get
+        self.q_proj = linear(dim, q_out, bias=bias, init=zb(qkv_init, qkv_init), rngs=rngs)
+        self.k_proj = linear(dim, kv_out, bias=bias, init=zb(qkv_init, qkv_init), rngs=rngs)
+        self.v_proj = linear(dim, kv_out, bias=bias, init=zb(qkv_init, qkv_init), rngs=rngs)
+        self.out_proj = linear(q_out, dim, bias=bias, init=zb(out_init, out_init), rngs=rngs)
+        self.attn_drop = attn_drop
+        self.proj_drop = proj_drop
+
+    def __call__(self, x, kv=None, kv_valid=None, mask=None, key=None):
+        k1, k2 = split_key(key, 2)
+        kv = x if kv is None else kv
+        B, Lq, _ = x.shape
+        Lk = kv.shape[1]
+        q = self.q_proj(x).reshape(B, Lq, self.num_heads, self.head_dim)       # (B, Lq, H, Dh)
+        k = self.k_proj(kv).reshape(B, Lk, self.num_kv_heads, self.head_dim)   # (B, Lk, Hkv, Dh)
+        v = self.v_proj(kv).reshape(B, Lk, self.num_kv_heads, self.head_dim)
+        rep = self.num_heads // self.num_kv_heads
+        if rep > 1:
+            k = jnp.repeat(k, rep, axis=2)                                     # (B, Lk, H, Dh)
+            v = jnp.repeat(v, rep, axis=2)
+        s = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) * self.head_dim ** -0.5
+        allowed = jnp.ones((B, 1, Lq, Lk), bool)
+        if kv_valid is not None:
+            allowed = allowed & kv_valid[:, None, None, :]
+        if mask is not None:
+            mask = jnp.asarray(mask, bool)
+            allowed = allowed & (mask[None, None] if mask.ndim == 2 else mask[:, None])
+        s = jnp.where(allowed, s, -jnp.inf)
+        smax = jnp.max(s, axis=-1, keepdims=True)
+        smax = jnp.where(jnp.isfinite(smax), smax, 0.0)
+        e = jnp.where(allowed, jnp.exp(s - smax), 0.0)
+        denom = jnp.sum(e, axis=-1, keepdims=True)
+        p = e / jnp.where(denom > 0, denom, 1.0)                               # (B, H, Lq, Lk)
+        p = dropout(p.astype(x.dtype), self.attn_drop, k1)
+        o = jnp.einsum("bhqk,bkhd->bqhd", p, v).reshape(B, Lq, -1)             # (B, Lq, H*Dh)
+        return dropout(self.out_proj(o), self.proj_drop, k2)
+
+
+class Block(nnx.Module):
+    """Pre-norm transformer block: x + dp(attn(norm1 x)), x + dp(mlp(norm2 x)). (B, L, D)."""
+
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, *, bias: bool,
+                 eps: float, drop: float = 0.0, attn_drop: float = 0.0, drop_path: float = 0.0,
+                 proj_drop: float = 0.0, qkv_init: str = "xavier", rngs: nnx.Rngs):
+        self.norm1 = LayerNorm(dim, eps, rngs=rngs)
+        self.attn = Attention(dim, num_heads, bias=bias, attn_drop=attn_drop,
+                              proj_drop=proj_drop, qkv_init=qkv_init, rngs=rngs)
+        self.norm2 = LayerNorm(dim, eps, rngs=rngs)
+        self.mlp = Mlp(dim, int(dim * mlp_ratio), dim, drop=drop, rngs=rngs)
+        self.drop_path = drop_path
+
+    def __call__(self, x, kv_valid=None, mask=None, key=None):
+        k1, k2, k3, k4 = split_key(key, 4)
+        x = x + drop_path(self.attn(self.norm1(x), kv_valid=kv_valid, mask=mask, key=k1),
+                          self.drop_path, k2)
+        return x + drop_path(self.mlp(self.norm2(x), key=k3), self.drop_path, k4)
