@@ -91,7 +91,8 @@ class Attention(nn.Module):
             any_key = allowed.any(-1, keepdim=True)                 # (B, 1, Sq, 1)
             scores = scores.masked_fill(~allowed, float("-inf"))
             scores = scores.masked_fill(~any_key, 0.0)              # no NaN in empty rows
-        probs = torch.softmax(scores.float(), dim=-1).to(q.dtype)
+        acc = scores if scores.dtype == torch.float64 else scores.float()
+        probs = torch.softmax(acc, dim=-1).to(q.dtype)              # float32 (or wider)
         if allowed is not None:
             probs = probs * any_key.to(probs.dtype)
         probs = F.dropout(probs, self.attn_drop, self.training)

@@ -1,0 +1,72 @@
+"""pmtorch.device: automatic choice, clear errors, safe import beside a broken torch_npu."""
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+import torch
+
+from pmtorch.device import DeviceError, distributed_backend, npu_status, select_device
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_auto_picks_cpu_here_and_says_so():
+    if npu_status()[0] or torch.cuda.is_available():
+        pytest.skip("this machine has an accelerator")
+    dev, msg = select_device("auto")
+    assert dev == torch.device("cpu")
+    assert "cpu" in msg and "auto" in msg and "no NPU" in msg
+
+
+def test_explicit_cpu():
+    assert select_device("cpu")[0].type == "cpu"
+
+
+def test_npu_absent_gives_clear_error():
+    if npu_status()[0]:
+        pytest.skip("an NPU is present")
+    with pytest.raises(DeviceError, match="torch-npu") as e:
+        select_device("npu")
+    assert "--device cpu" in str(e.value) and "CANN" in str(e.value)
+
+
+def test_unknown_device_rejected():
+    with pytest.raises(DeviceError, match="expected auto, npu, cuda or cpu"):
+        select_device("tpu")
+
+
+def test_backends():
+    assert distributed_backend("cpu") == "gloo"
+    assert distributed_backend(torch.device("cuda", 0)) == "nccl"
+    assert distributed_backend("meta") == "gloo"
+
+
+def test_import_with_broken_torch_npu(tmp_path):
+    """A torch_npu that raises ImportError on import (as without CANN) must not break pmtorch."""
+    pkg = tmp_path / "torch_npu"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("raise ImportError('libascendcl.so: cannot open shared object file')\n")
+    code = textwrap.dedent("""
+        import os, pmtorch
+        assert os.environ.get("TORCH_DEVICE_BACKEND_AUTOLOAD") == "0", os.environ.get("TORCH_DEVICE_BACKEND_AUTOLOAD")
+        import pmtorch.model
+        from pmtorch.device import select_device, npu_status, DeviceError
+        ok, why = npu_status()
+        assert not ok and "libascendcl" in why, why
+        dev, msg = select_device("auto")
+        print(dev.type, msg)
+        try:
+            select_device("npu")
+        except DeviceError as e:
+            print("ERR", e)
+    """)
+    env = dict(os.environ, PYTHONPATH=f"{tmp_path}{os.pathsep}{ROOT}")
+    env.pop("TORCH_DEVICE_BACKEND_AUTOLOAD", None)
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "ERR --device npu" in r.stdout and "libascendcl" in r.stdout

@@ -1,0 +1,194 @@
+"""pmtorch model: upstream parameter counts, attention masks, FPN interpolation, init, padding."""
+
+import json
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from pmcore.config import load_config
+from pmcore.contract import frame
+from pmcore.masks import neighborhood_mask
+from pmtorch.agent_encoder import interpolate_linear
+from pmtorch.info import param_counts
+from pmtorch.layers import Attention
+from pmtorch.model import PanguMotion, build_model
+from torch_fakes import fake_batch, pad_batch
+
+UPSTREAM = Path(__file__).resolve().parents[2] / "shared" / "data" / "upstream"
+PRESETS = {  # preset -> (upstream state-dict file, trainable, frozen) per ARCHITECTURE.md
+    "realmotion_i": ("RealMotion_I", 1_923_153, 0),
+    "realmotion": ("RealMotion", 2_908_233, 0),
+    "pangumotion_i": ("RealMotion_pangu_I", 2_314_577, 35_398_656),
+    "pangumotion": ("RealMotion_pangu", 2_749_393, 35_398_656),
+    "llamamotion": ("RealMotion_llama", 3_404_753, 202_387_456),
+}
+RENAME = {"pangu_dim_mapper1": "llm_in", "pangu": "llm", "pangu_dim_mapper2": "llm_out",
+          "llama_dim_mapper1": "llm_in", "llama": "llm", "llama_dim_mapper2": "llm_out"}
+
+
+def tiny(*overrides):
+    return load_config("tiny", list(overrides))
+
+
+def quiet_build(cfg, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return build_model(cfg, **kw)
+
+
+@pytest.mark.parametrize("preset", list(PRESETS))
+def test_parameter_counts_equal_upstream(preset):
+    up, trainable, frozen = PRESETS[preset]
+    with torch.device("meta"):  # llamamotion's 200M frozen parameters cost no memory
+        model = PanguMotion(load_config(preset))
+    c = param_counts(model)
+    assert (c["trainable"], c["frozen"]) == (trainable, frozen)
+    path = UPSTREAM / f"{up}_state_dict.json"
+    if not path.exists():
+        pytest.skip(f"{path} absent (needs ../shared)")
+    ref = json.loads(path.read_text())
+    assert ref["trainable_params"] == trainable and ref["frozen_params"] == frozen
+    want = {RENAME.get(k, k): v["total"] for k, v in ref["params_by_top_module"].items()}
+    assert c["modules"] == want
+    buffers = {k for k, _ in model.named_buffers()}
+    assert len(buffers) == len(ref["buffers"]) == 6
+
+
+def _brute_attention(attn: Attention, x, allowed):
+    """Per-query loop over the allowed keys, straight from the formula."""
+    B, S, _ = x.shape
+    H, dh = attn.num_heads, attn.head_dim
+    q = attn.q_proj(x).view(B, S, H, dh)
+    k = attn.k_proj(x).view(B, S, attn.num_kv_heads, dh)
+    v = attn.v_proj(x).view(B, S, attn.num_kv_heads, dh)
+    r = H // attn.num_kv_heads
+    out = torch.zeros(B, S, H, dh, dtype=x.dtype)
+    for b in range(B):
+        for h in range(H):
+            g = h // r
+            for i in range(S):
+                keys = [j for j in range(S) if allowed[b, i, j]]
+                if not keys:
+                    continue
+                s = torch.stack([q[b, i, h] @ k[b, j, g] for j in keys]) / math.sqrt(dh)
+                p = torch.softmax(s, 0)
+                out[b, i, h] = sum(p[n] * v[b, j, g] for n, j in enumerate(keys))
+    return attn.out_proj(out.reshape(B, S, H * dh))
+
+
+@pytest.mark.parametrize("L,k", [(30, 3), (15, 3), (8, 5), (5, 5), (4, 5)])
+def test_neighborhood_attention_vs_brute_force(L, k):
+    torch.manual_seed(0)
+    attn = Attention(8, 2, bias=True).double().eval()
+    x = torch.randn(2, L, 8, dtype=torch.float64)
+    mask = torch.from_numpy(neighborhood_mask(L, k))
+    allowed = np.zeros((2, L, L), bool)
+    for i in range(L):  # the NATTEN window rule, written out
+        s = min(max(i - k // 2, 0), max(L - k, 0))
+        allowed[:, i, s:s + k] = True
+    assert np.array_equal(mask.numpy(), allowed[0])
+    got = attn(x, mask=mask)
+    torch.testing.assert_close(got, _brute_attention(attn, x, allowed), rtol=0, atol=1e-12)
+
+
+def test_gqa_key_padding_and_empty_rows():
+    torch.manual_seed(1)
+    attn = Attention(16, 4, num_kv_heads=2, bias=True, head_dim=8).double().eval()
+    x = torch.randn(2, 6, 16, dtype=torch.float64, requires_grad=True)
+    kv_valid = torch.tensor([[1, 1, 1, 0, 0, 0], [1, 0, 1, 0, 1, 1]], dtype=torch.bool)
+    mask = torch.ones(6, 6, dtype=torch.bool)
+    mask[2] = False  # query 2 may attend nothing
+    allowed = (kv_valid[:, None, :] & mask[None]).numpy()
+    got = attn(x, kv_valid=kv_valid, mask=mask)
+    torch.testing.assert_close(got, _brute_attention(attn, x, allowed), rtol=0, atol=1e-12)
+    torch.testing.assert_close(got[:, 2], attn.out_proj.bias.expand(2, -1))
+    got.sum().backward()
+    assert torch.isfinite(x.grad).all()
+
+
+@pytest.mark.parametrize("l_in,l_out", [(15, 30), (8, 15), (13, 25), (25, 50), (4, 9)])
+def test_interpolate_linear_formula_and_torch(l_in, l_out):
+    x = torch.randn(3, 5, l_in)
+    got = interpolate_linear(x, l_out)
+    ref = F.interpolate(x, size=l_out, mode="linear", align_corners=False)
+    torch.testing.assert_close(got, ref, rtol=0, atol=1e-6)
+    # the B.2 formula by hand at one output index
+    j = l_out - 2
+    src = max((j + 0.5) * l_in / l_out - 0.5, 0.0)
+    i0 = int(math.floor(src))
+    i1 = min(i0 + 1, l_in - 1)
+    w = src - i0
+    torch.testing.assert_close(got[..., j], x[..., i0] * (1 - w) + x[..., i1] * w, atol=1e-5, rtol=0)
+
+
+def test_initialisation_follows_upstream():
+    cfg = load_config("pangumotion", ["llm.weights=random", "llm.allow_random=true",
+                                      "llm.hidden_size=64", "llm.intermediate_size=128",
+                                      "llm.num_heads=4", "llm.num_kv_heads=2", "llm.head_dim=16"])
+    m = quiet_build(cfg, seed=3)
+    mln = m.scene_interact.mln
+    assert torch.all(mln.gamma.weight == 0) and torch.all(mln.gamma.bias == 1)
+    assert torch.all(mln.beta.weight == 0) and torch.all(mln.beta.bias == 0)
+    assert abs(m.actor_type_embed.std().item() - 0.02) < 0.003
+    w = m.blocks[0].mlp.fc1.weight  # xavier: U(+-sqrt(6 / (in + out)))
+    bound = math.sqrt(6 / sum(w.shape))
+    assert w.abs().max() <= bound and w.abs().max() > 0.9 * bound
+    assert torch.all(m.blocks[0].mlp.fc1.bias == 0)
+    qkv = m.hist_embed.levels[0].blocks[0].attn.q_proj.weight  # fused (3d, d) xavier
+    d = qkv.shape[1]
+    assert qkv.abs().max() <= math.sqrt(6 / (4 * d))
+    w = m.llm_in.weight  # torch default U(+-1/sqrt(fan_in)), not xavier
+    assert w.abs().max() <= 1 / math.sqrt(w.shape[1]) and w.abs().max() > 0.9 / math.sqrt(w.shape[1])
+    w = m.scene_interact.inter_blocks[0].mlp.fc1.weight
+    assert w.abs().max() <= 1 / math.sqrt(w.shape[1])
+    assert not any(p.requires_grad for p in m.llm.parameters())
+    assert torch.all(m.llm.norm.weight == 1)
+    m.train()
+    assert m.training and not m.llm.training
+    m2 = quiet_build(cfg, seed=3)
+    assert all(torch.equal(a, b) for a, b in zip(m.state_dict().values(), m2.state_dict().values()))
+
+
+@pytest.mark.parametrize("overrides", [(), ("model.trajectory_stream=true",
+                                            "model.agent_attention=neighborhood",
+                                            "model.attention_bias=true")])
+def test_padding_invariance_eval(overrides):
+    cfg = tiny(*overrides)
+    model = quiet_build(cfg).eval()
+    base = fake_batch(cfg, B=2, N=5, M=7, n_valid=[5, 3], m_valid=[7, 4], seed=2)
+    padded = pad_batch(base, N=9, M=12)
+    mem_a = mem_b = None
+    with torch.no_grad():
+        for g in range(cfg.data.num_frames):
+            a, mem_a = model(frame(base, g), mem_a)
+            b, mem_b = model(frame(padded, g), mem_b)
+            torch.testing.assert_close(a["y_hat"], b["y_hat"], atol=2e-5, rtol=1e-5)
+            torch.testing.assert_close(a["pi"], b["pi"], atol=2e-5, rtol=1e-5)
+            torch.testing.assert_close(a["y_hat_others"], b["y_hat_others"][:, :4],
+                                       atol=2e-5, rtol=1e-5)
+    assert torch.isfinite(a["y_hat"]).all()
+
+
+def test_taps_and_memory_shapes():
+    cfg = tiny("model.trajectory_stream=true")
+    model = quiet_build(cfg).eval()
+    b = fake_batch(cfg, B=2, N=5, M=7)
+    out, mem = model(frame(b, 0), None, taps=True)
+    out, mem = model(frame(b, 1), mem, taps=True)
+    t = out["taps"]
+    D, H = cfg.model.embed_dim, cfg.llm.hidden_size
+    assert t["tokens"].shape == (2, 12, D) and t["llm.layers.0"].shape == (2, 12, H)
+    assert t["traj_interact"].shape == (2, 6, D)
+    assert not torch.equal(t["y_hat_refined"], t["y_hat"])
+    assert mem["glo_y_hat"].shape == (2, 6, 60, 2) and not mem["glo_y_hat"].requires_grad
+    assert mem["x_encoder"].requires_grad  # the memory is not detached
+    # glo_y_hat rotates back: glo @ R(theta) == y_hat (local = global @ R)
+    th = torch.from_numpy(b["theta"][1])
+    R = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
+    back = torch.einsum("bkfi,bij->bkfj", mem["glo_y_hat"], R)
+    torch.testing.assert_close(back, out["y_hat"].detach(), atol=1e-5, rtol=1e-5)
