@@ -189,6 +189,10 @@ class SceneDataset:
                 rows = raw["scenarios"]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
                 raise ContractError(f"{index}: not a scenario index ({e})") from None
+            for key in ("lane_points", "total_steps"):
+                if key in raw and raw[key] != getattr(self.cfg, key):
+                    raise ContractError(f"{index}: written with {key}={raw[key]}, but "
+                                        f"data.{key}={getattr(self.cfg, key)}")
             for i, r in enumerate(rows):
                 if "path" not in r:
                     raise ContractError(f"{index}: scenarios[{i}] has no 'path'")

@@ -6,6 +6,7 @@ measured in ../shared/data/upstream/ANCHORS.md ("Preprocessing").
 
 import dataclasses
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -14,7 +15,7 @@ import pandas as pd
 import pytest
 
 from pmcore.config import load_config
-from pmcore.contract import validate_sample
+from pmcore.contract import ContractError, validate_sample
 from pmcore.dataset import SceneDataset, make_subscenes, wrap_angle
 
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
@@ -248,3 +249,24 @@ def test_scene_dataset_reads_index_and_files(scenarios, cfg, tmp_path):
 def test_missing_index_is_a_clear_error(tmp_path, cfg):
     with pytest.raises(FileNotFoundError, match="index.json"):
         SceneDataset(tmp_path, cfg)
+
+
+@needs_data
+def test_preprocessed_tree_to_batches(cfg, tmp_path):
+    """pmcore.preprocess output -> SceneDataset -> BatchLoader, end to end."""
+    from pmcore.batching import BatchLoader
+    from pmcore.preprocess import preprocess
+    raw = tmp_path / "raw"
+    for sid, split in IDS.items():
+        shutil.copytree(SAMPLES / sid, raw / split / sid)
+    preprocess(raw, tmp_path / "out", workers=1, cfg=cfg, progress=False)
+    train = SceneDataset(tmp_path / "out", cfg, split="train")
+    assert len(train) == 2 and len(SceneDataset(tmp_path / "out", cfg)) == 4
+    batches = list(BatchLoader(train, cfg, batch_size=2, num_workers=1).epoch(0))
+    assert len(batches) == 1
+    b = batches[0]
+    assert b["x_valid"].shape[:3] == (3, 2, 24) and b["lane_valid"].shape[2] == 80
+    assert sorted(b["x_key_valid"].sum(2)[:, 0].tolist() + b["x_key_valid"].sum(2)[:, 1].tolist()) \
+        == sorted(AGENTS["0a0a2bb7"] + AGENTS["0a1e6f0a"])
+    with pytest.raises(ContractError, match="lane_points"):
+        SceneDataset(tmp_path / "out", dataclasses.replace(cfg, lane_points=10))
