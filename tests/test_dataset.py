@@ -270,3 +270,98 @@ def test_preprocessed_tree_to_batches(cfg, tmp_path):
         == sorted(AGENTS["0a0a2bb7"] + AGENTS["0a1e6f0a"])
     with pytest.raises(ContractError, match="lane_points"):
         SceneDataset(tmp_path / "out", dataclasses.replace(cfg, lane_points=10))
+
+
+# A hand-built scenario (always runs): S = 6 slots, sub-scenes at s = 3 and 4, T = 3, F = 2,
+# P = 4, radius / box 50 m, outlier distance 5 m. The focal agent (index 1) drives north at
+# 1 m/step from (10, 20), so the frame rotates by -90 deg: local (x, y) = (dy, -dx).
+SMALL = dataclasses.replace(load_config("tiny").data, history_steps=3, future_steps=2,
+                            split_points=(3, 4), observed_steps=4, total_steps=6, lane_points=4,
+                            agent_radius=50.0, lane_box=50.0, outlier_distance=5.0)
+
+
+def _hand_scenario() -> dict:
+    t = np.arange(6, dtype=np.float32)
+    one = np.ones(6, np.float32)
+    tracks = [  # (x(t), y(t), heading, valid, combined type)
+        (12 * one, 20 + t, np.pi, np.ones(6, bool), 0),                  # 0: 2 m east of focal
+        (10 * one, 20 + t, np.pi / 2, np.ones(6, bool), 0),              # 1: focal
+        (30 * one, 20 + t, 0.0, np.ones(6, bool), 1),                    # 2: 20 m from lanes
+        (11 * one, 18 + t, 0.0, np.arange(6) != 2, 0),                   # 3: missing at t = 2
+        (10 * one, 100 * one, 0.0, np.ones(6, bool), 0),                 # 4: outside radius
+        (9 * one, 30 * one, -np.pi + 0.1, np.ones(6, bool), 3),          # 5: static (type 3)
+        (5.5 * one, 22 * one, 0.0, np.ones(6, bool), 1),                 # 6: near the zeroed pts
+    ]
+    A = len(tracks)
+    pos = np.zeros((A, 6, 2), np.float32)
+    ang = np.zeros((A, 6), np.float32)
+    valid = np.zeros((A, 6), bool)
+    attr = np.zeros((A, 3), np.uint8)
+    for a, (x, y, h, v, ct) in enumerate(tracks):
+        pos[a, v] = np.stack([x, y], -1)[v]
+        ang[a, v] = h
+        valid[a] = v
+        attr[a, 2] = ct
+    vel = np.where(valid, t, 0).astype(np.float32)
+    lanes = np.array([[[11, 15], [11, 20], [11, 25], [11, 30]],            # A: kept
+                      [[200, 200], [201, 200], [202, 200], [203, 200]],    # B: outside the box
+                      [[11, 20], [11, 45], [11, 70], [11, 95]]], np.float32)  # C: last point out
+    return {"x_positions": pos, "x_angles": ang, "x_velocity": vel, "x_valid": valid,
+            "x_attr": attr, "agent_ids": np.array([f"a{i}" for i in range(A)]),
+            "focal_idx": np.int64(1), "scored_idx": np.zeros(0, np.int64),
+            "lane_positions": lanes, "lane_attr": np.zeros((3, 3), np.float32),
+            "scenario_id": np.array("hand"), "city": np.array("c"), "split": np.array("train"),
+            "num_observed": np.int64(6)}
+
+
+def test_hand_scenario_selection_and_features():
+    s = make_subscenes(_hand_scenario(), SMALL)
+    validate_sample(s)
+    assert s["focal_track_id"] == "a1" and s["scenario_id"] == "hand"
+    # frame 0 (s = 3, current t = 2): focal, 0, 5, 6; 2 is an outlier, 3 invalid now, 4 too far
+    # frame 1 (s = 4): 3 is back
+    assert s["x_key_valid"].sum(1).tolist() == [4, 5]
+    np.testing.assert_allclose(s["origin"], [[10, 22], [10, 23]])
+    np.testing.assert_allclose(s["theta"], np.pi / 2)
+    np.testing.assert_allclose(s["timestamp"], [0.3, 0.4], rtol=1e-6)
+    g0 = {k: v[0] for k, v in s.items() if isinstance(v, np.ndarray)}
+    np.testing.assert_allclose(g0["x_positions"][0], [[-2, 0], [-1, 0], [0, 0]], atol=1e-5)
+    np.testing.assert_allclose(g0["x_positions"][1], [[-2, -2], [-1, -2], [0, -2]], atol=1e-5)
+    np.testing.assert_allclose(g0["x_centers"][:4], [[0, 0], [0, -2], [8, 1], [0, 4.5]], atol=1e-5)
+    np.testing.assert_allclose(g0["target"][1], [[1, 0], [2, 0]], atol=1e-5)   # own displacement
+    assert g0["target_valid"][:3].tolist() == [[True, True], [True, True], [False, False]]
+    np.testing.assert_allclose(g0["x_angles"][:3, -1], [0, np.pi / 2, np.pi / 2 + 0.1], atol=1e-5)
+    np.testing.assert_allclose(g0["x_positions_diff"][1], [[0, 0], [1, 0], [1, 0]], atol=1e-5)
+    np.testing.assert_allclose(g0["x_velocity_diff"][1], [0, 1, 1])
+    assert g0["x_type"][:4].tolist() == [0, 0, 3, 1]
+    # agent 3 in frame 1: history t = 1, 2, 3 with t = 2 missing -> no valid pair, zero position
+    a3 = 2
+    assert s["x_valid"][1, a3].tolist() == [True, False, True]
+    assert not s["x_positions_diff"][1, a3].any() and not s["x_positions"][1, a3, 1].any()
+    np.testing.assert_allclose(s["x_centers"][1, a3], [-2, -1], atol=1e-5)
+    # lanes: B dropped; C keeps 3 points, the 4th (73 m ahead) zeroed; centre/angle before zeroing
+    assert s["lane_valid"][0].tolist() == [[True] * 4, [True, True, True, False]]
+    np.testing.assert_allclose(s["lane_positions"][0, 1], [[-2, -1], [23, -1], [48, -1], [0, 0]],
+                               atol=1e-4)
+    np.testing.assert_allclose(s["lane_centers"][0], [[0.5, -1], [35.5, -1]], atol=1e-4)
+    np.testing.assert_allclose(s["lane_angles"][0], [0, 0], atol=1e-6)
+
+
+def test_hand_scenario_outlier_rule_counts_zeroed_points():
+    # agent 6 is 4.5 m from the zeroed lane point at the origin and > 5 m from every real one
+    big_box = dataclasses.replace(SMALL, lane_box=1000.0, agent_radius=50.0)
+    s = make_subscenes(_hand_scenario(), big_box)
+    assert s["x_key_valid"].sum(1).tolist() == [3, 4]
+    assert s["lane_key_valid"].sum(1).tolist() == [3, 3]
+
+
+def test_hand_scenario_test_split_and_empty_map():
+    sc = _hand_scenario()
+    sc.update(num_observed=np.int64(4), split=np.array("test"))
+    sc = {k: (v[:, :4] if k in ("x_positions", "x_angles", "x_velocity", "x_valid") else v)
+          for k, v in sc.items()}                                        # only observed slots
+    s = make_subscenes(sc, SMALL)
+    assert "target" not in s and validate_sample(s)["N"] == 5
+    sc["lane_positions"] = np.zeros((0, 4, 2), np.float32)
+    s = make_subscenes(sc, SMALL)                 # no lane to be near: only the focal agent
+    assert s["x_key_valid"].sum(1).tolist() == [1, 1] and s["lane_valid"].shape == (2, 0, 4)
