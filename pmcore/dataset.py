@@ -220,7 +220,8 @@ class SceneDataset:
             sample = make_subscenes(load_scenario_npz(path), self.cfg)
             dims = validate_sample(sample, where=path)
         except (ContractError, KeyError) as e:
-            raise ContractError(f"{path}: {e}") from e
+            msg = str(e)
+            raise ContractError(msg if path in msg else f"{path}: {msg}") from e
         self._sizes[i] = (dims["N"], dims["M"])
         return sample
 
