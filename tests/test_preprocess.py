@@ -154,3 +154,29 @@ def test_load_npz_refuses_bad_files(tmp_path):
     np.savez(tmp_path / "part.npz", x_positions=np.zeros((1, 110, 2), np.float32))
     with pytest.raises(ContractError, match="missing fields"):
         load_npz(tmp_path / "part.npz")
+
+
+def test_cli_synth_preprocess_bench(tmp_path, capsys):
+    from pmcore.cli import main
+
+    raw, out = tmp_path / "raw", tmp_path / "out"
+    assert main(["synth", "--out", str(raw), "--scenes", "3", "--seed", "4"]) == 0
+    (raw / "train" / "broken").mkdir()
+    (raw / "train" / "broken" / "scenario_broken.parquet").write_bytes(b"PAR1 nope")
+    assert main(["preprocess", "--raw", str(raw), "--out", str(out), "--quiet",
+                 "--config", "tiny"]) == 0
+    text = capsys.readouterr().out
+    assert "3 done, 0 skipped, 1 failed" in text and "FAILED broken: cannot read parquet" in text
+    assert len(read_index(out)["scenarios"]) == 3
+    only_bad = tmp_path / "bad"
+    (only_bad / "x").mkdir(parents=True)
+    (only_bad / "x" / "scenario_x.parquet").write_bytes(b"")
+    assert main(["preprocess", "--raw", str(only_bad), "--out", str(tmp_path / "o2"),
+                 "--quiet"]) == 2
+    assert main(["preprocess", "--raw", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    js = tmp_path / "bench.json"
+    assert main(["bench", "preprocess", "--raw", str(raw), "--synthetic", "2", "--repeats", "1",
+                 "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    assert res["real"]["scenarios"] == 3 and res["synthetic"]["scenarios"] == 2
+    assert res["real"]["ms_per_scenario"] > 0 and res["real"]["scenarios_per_s"] > 0
