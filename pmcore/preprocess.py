@@ -3,9 +3,10 @@
 Layout written under `out_dir`:
   <split>/<scenario_id>.npz   contract.SCENARIO_FIELDS arrays (np.savez; strings as unicode
                               arrays), readable with allow_pickle=False (`load_npz`).
-  index.json                  {"version", "lane_points", "total_steps", "scenarios": [{"id",
-                              "split", "num_actors", "num_lanes", "path" (relative to out_dir), and "repairs" when ingest dropped or
-                              resampled data (IngestReport counts)}]}
+  index.json                  {"version", "lane_points", "total_steps", "fields",
+                              "scenarios": [{"id", "split", "num_actors", "num_lanes",
+                              "path" (relative to out_dir), "repairs" (only when ingest
+                              dropped or resampled data: IngestReport counts)}]}
   failures.json               [{"id", "path", "reason"}] of this run.
 
 Every scenario is independent: a failure is recorded and the run goes on. Files are written to a

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 
 from pmcore.config import DataConfig
-from pmcore.ingest import ingest_scenario
+from pmcore.ingest import ScenarioError, ingest_scenario
 from pmcore.preprocess import find_scenarios, save_npz
 
 __all__ = ["UPSTREAM_EXTRACTOR_MS", "bench_preprocess", "default_samples_dir", "format_bench"]
@@ -43,10 +43,14 @@ def _time(fn, repeats: int) -> float:
 
 
 def _bench_dir(raw: Path, cfg: DataConfig, repeats: int, tmp: Path) -> dict:
-    rows = []
+    rows, failed = [], []
     for parquet in find_scenarios(raw):
         sid = parquet.stem.rsplit("_", 1)[-1]
-        d, _ = ingest_scenario(parquet, cfg=cfg)
+        try:
+            d, _ = ingest_scenario(parquet, cfg=cfg)
+        except ScenarioError as e:
+            failed.append({"id": sid, "reason": e.reason})
+            continue
         ms = _time(lambda: ingest_scenario(parquet, cfg=cfg), repeats)
         write_ms = _time(lambda: save_npz(tmp / f"{sid}.npz", d), repeats)
         row = {"id": sid, "actors": int(len(d["agent_ids"])), "lanes": int(len(d["lane_attr"])),
@@ -56,12 +60,12 @@ def _bench_dir(raw: Path, cfg: DataConfig, repeats: int, tmp: Path) -> dict:
             row["speedup"] = round(UPSTREAM_EXTRACTOR_MS[sid] / ms, 2)
         rows.append(row)
     if not rows:
-        return {"scenarios": 0, "rows": []}
+        return {"scenarios": 0, "rows": [], "failed": failed}
     mean = statistics.fmean(r["ingest_ms"] for r in rows)
     out = {"scenarios": len(rows), "ms_per_scenario": round(mean, 2),
            "scenarios_per_s": round(1e3 / mean, 1),
            "write_ms_per_scenario": round(statistics.fmean(r["write_ms"] for r in rows), 2),
-           "rows": rows}
+           "rows": rows, "failed": failed}
     up = [r for r in rows if "upstream_ms" in r]
     if up:
         up_mean = statistics.fmean(r["upstream_ms"] for r in up)
@@ -98,7 +102,8 @@ def format_bench(res: dict) -> str:
     for part in ("real", "synthetic"):
         r = res.get(part)
         if not r or not r.get("scenarios"):
-            lines.append(f"{part}: no scenarios" + (f" under {res['raw']}" if part == "real" else ""))
+            where = f" under {res['raw']}" if part == "real" else ""
+            lines.append(f"{part}: no scenarios{where}")
             continue
         lines.append(f"{part}: {r['scenarios']} scenarios, {r['ms_per_scenario']:.1f} ms/scenario, "
                      f"{r['scenarios_per_s']:.1f} scenarios/s (ingest, 1 process); "
@@ -113,6 +118,8 @@ def format_bench(res: dict) -> str:
                 lines.append(f"  upstream Av2Extractor (ANCHORS.md): "
                              f"{r['upstream_ms_per_scenario']:.1f} ms/scenario -> "
                              f"speed-up x{r['speedup_vs_upstream']:.1f}")
-        else:
+        for f in r.get("failed", []):
+            lines.append(f"  skipped {f['id']}: {f['reason']}")
+        if part == "synthetic":
             lines.append(f"  generation {r['generate_ms_per_scenario']:.1f} ms/scenario")
     return "\n".join(lines)

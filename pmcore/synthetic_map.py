@@ -102,7 +102,8 @@ def _arms(rng: np.random.Generator) -> list[_Arm]:
     num = 3 if rng.random() < 0.3 else 4
     base = rng.uniform(-np.pi, np.pi)
     skip = int(rng.integers(4))
-    phis = [base + k * np.pi / 2 + rng.uniform(-0.25, 0.25) for k in range(4) if num == 4 or k != skip]
+    phis = [base + k * np.pi / 2 + rng.uniform(-0.25, 0.25)
+            for k in range(4) if num == 4 or k != skip]
     width = rng.uniform(3.2, 4.0)
     arms = []
     for phi in phis:

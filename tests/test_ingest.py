@@ -15,8 +15,10 @@ from pmcore.contract import validate_scenario
 from pmcore.ingest import ScenarioError, ingest_scenario, load_scenario
 
 SAMPLES = Path(__file__).parents[2] / "shared" / "data" / "av2_samples"
-IDS = {"val": "00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff", "train": "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca",
-       "nosplit": "0a1e6f0a-1817-4a98-b02e-db8c9327d151", "test": "0a0af725-fbc3-41de-b969-3be718f694e2"}
+IDS = {"val": "00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff",
+       "train": "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca",
+       "nosplit": "0a1e6f0a-1817-4a98-b02e-db8c9327d151",
+       "test": "0a0af725-fbc3-41de-b969-3be718f694e2"}
 # Written out by hand from UPSTREAM_SPEC A.1 (not taken from pmcore).
 FINE = {"vehicle": 0, "pedestrian": 1, "motorcyclist": 2, "cyclist": 3, "bus": 4, "static": 5,
         "background": 6, "construction": 7, "riderless_bicycle": 8, "unknown": 9}

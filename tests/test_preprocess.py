@@ -179,4 +179,5 @@ def test_cli_synth_preprocess_bench(tmp_path, capsys):
                  "--json", str(js)]) == 0
     res = json.loads(js.read_text())
     assert res["real"]["scenarios"] == 3 and res["synthetic"]["scenarios"] == 2
+    assert [f["id"] for f in res["real"]["failed"]] == ["broken"]
     assert res["real"]["ms_per_scenario"] > 0 and res["real"]["scenarios_per_s"] > 0
