@@ -120,7 +120,7 @@ def _col(table: pa.Table, name: str) -> np.ndarray:
 def _tracks(sid: str, table: pa.Table, cfg: DataConfig, report: IngestReport) -> dict:
     """Vectorised per-track arrays: (A, S, ...) from the (rows,) columns."""
     S = cfg.total_steps
-    enc = table.column("track_id").combine_chunks().dictionary_encode()
+    enc = table.column("track_id").cast(pa.string()).combine_chunks().dictionary_encode()
     track = np.asarray(enc.indices.to_numpy(zero_copy_only=False), dtype=np.int64)  # (rows,)
     agent_ids = [str(x) for x in enc.dictionary.to_pylist()]  # first-appearance order
     A = len(agent_ids)

@@ -143,3 +143,39 @@ def test_cul_de_sac_gets_p_points():
     np.testing.assert_allclose(w[0], np.linalg.norm(arc - [5.0, 5.0], axis=1).mean())
     np.testing.assert_allclose(c[1], [[x, 2.0] for x in (0, 5, 10, 15, 20)])
     assert w[1] == pytest.approx(4.0)
+
+
+def test_typed_errors_and_repairs(tmp_path):
+    from pmcore.synthetic import write_synthetic
+
+    dirs = write_synthetic(tmp_path, 4, seed=9)
+    pq_of = [d / f"scenario_{d.name}.parquet" for d in dirs]
+    focal = [pd.read_parquet(p)["focal_track_id"][0] for p in pq_of]
+
+    df = pd.read_parquet(pq_of[0])
+    df.loc[df.track_id == df.track_id[0], "object_type"] = "hovercraft"
+    df.to_parquet(pq_of[0])
+    with pytest.raises(ScenarioError, match="hovercraft") as e:
+        load_scenario(dirs[0])
+    assert e.value.scenario_id == dirs[0].name
+
+    df = pd.read_parquet(pq_of[1])
+    df = df[~((df.track_id == focal[1]) & (df.timestep == 39))]
+    df.to_parquet(pq_of[1])
+    with pytest.raises(ScenarioError, match=r"steps \[39\]"):
+        load_scenario(dirs[1])
+
+    df = pd.read_parquet(pq_of[2])
+    dup = df[df.track_id == focal[2]].iloc[[10]].copy()
+    dup["position_x"] += 100.0
+    pd.concat([df, dup], ignore_index=True).to_parquet(pq_of[2])
+    sc, rep = ingest_scenario(dirs[2])
+    assert rep.duplicate_observations == 1
+    f = int(sc["focal_idx"])
+    assert sc["x_positions"][f, int(dup.timestep.iloc[0]), 0] == np.float32(dup.position_x.iloc[0])
+
+    df = pd.read_parquet(pq_of[3])
+    df.loc[df.index[:2], "timestep"] = 500
+    df.to_parquet(pq_of[3])
+    sc, rep = ingest_scenario(dirs[3])
+    assert rep.dropped_observations == 2 and sc["x_valid"].shape[1] == 110
