@@ -232,7 +232,8 @@ def build_map(rng: np.random.Generator) -> RoadMap:
 
 
 def _pts(xy: np.ndarray, z: float) -> list[dict]:
-    return [{"x": round(float(x), 2), "y": round(float(y), 2), "z": round(z, 2)} for x, y in xy]
+    z = round(float(z), 2)
+    return [{"x": x, "y": y, "z": z} for x, y in np.round(xy, 2).tolist()]
 
 
 def av2_map_json(road: RoadMap, transform, z: float) -> dict:
