@@ -179,3 +179,20 @@ def test_typed_errors_and_repairs(tmp_path):
     df.to_parquet(pq_of[3])
     sc, rep = ingest_scenario(dirs[3])
     assert rep.dropped_observations == 2 and sc["x_valid"].shape[1] == 110
+
+
+def test_actor_order_is_first_appearance_not_av2_sorted(tmp_path):
+    """av2's loader sorts tracks by id (groupby); upstream and we keep parquet row order."""
+    from pmcore.synthetic import write_synthetic
+
+    (d,) = write_synthetic(tmp_path, 1, seed=2)
+    pqf = d / f"scenario_{d.name}.parquet"
+    df = pd.read_parquet(pqf)
+    order = list(df.track_id.unique())[::-1]  # reversed track blocks
+    df = pd.concat([df[df.track_id == t] for t in order], ignore_index=True)
+    df.to_parquet(pqf)
+    sc = load_scenario(d)
+    assert list(sc["agent_ids"]) == order
+    assert [t.track_id for t in load_argoverse_scenario_parquet(pqf).tracks] == sorted(order)
+    f = int(sc["focal_idx"])
+    assert sc["agent_ids"][f] == df.focal_track_id[0]
