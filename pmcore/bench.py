@@ -1,0 +1,228 @@
+"""Framework-free benchmark helpers shared by `pmjax bench` and `pmtorch bench`.
+
+Timing (warm-up calls, then the median), peak RSS, the anchor batch of ANCHORS.md (the three
+labelled AV2 samples repeated [0, 1, 2, 0, 1, 2, 0, 1]), a "widely different sizes" batch,
+padding statistics, analytic FLOPs of the LLM block, loader throughput and a NumPy matmul.
+
+Shape letters: G sub-scenes, B batch, N agents, M lanes, P lane points, T history, F future,
+S = N + M tokens, H LLM hidden, I LLM intermediate, Dh head dim.
+"""
+
+from __future__ import annotations
+
+import resource
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .batching import BatchLoader, collate
+from .config import Config, DataConfig, LLMConfig
+
+__all__ = [
+    "ANCHOR_IDS", "ANCHOR_ORDER", "SHARED_SAMPLES", "BENCH_KEYS", "time_calls", "peak_rss_mb",
+    "anchor_samples", "anchor_batch", "wide_samples", "wide_batch", "tokens_padded_fraction",
+    "token_counts", "llm_flops", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
+    "bench_config",
+]
+
+SHARED_SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
+# The labelled real samples of ANCHORS.md, in its order, with the split used there.
+ANCHOR_IDS = (("00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff", "val"),
+              ("0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca", "train"),
+              ("0a1e6f0a-1817-4a98-b02e-db8c9327d151", "train"))
+ANCHOR_ORDER = (0, 1, 2, 0, 1, 2, 0, 1)
+
+# Every key a bench report holds (pmjax and pmtorch alike).
+BENCH_KEYS = ("train_samples_per_s", "infer_ms_p50", "stream_step_ms_p50", "compile_s",
+              "peak_rss_mb", "llm_gflops_per_s", "matmul_gflops_per_s", "tokens_padded_fraction",
+              "loader_samples_per_s")
+
+
+def bench_config(cfg: Config) -> Config:
+    """cfg with random frozen weights allowed when no weights file is named (benchmarks only)."""
+    import dataclasses
+
+    if cfg.llm.enabled and not cfg.llm.weights:
+        cfg = cfg.replace(llm=dataclasses.replace(cfg.llm, weights="random", allow_random=True))
+    return cfg
+
+
+def time_calls(fn: Callable[[], object], repeat: int, warmup: int = 2) -> dict:
+    """Calls fn `warmup` times untimed, then `repeat` times; fn must block until done.
+
+    Returns {"median_s", "min_s", "times_s"} (wall clock, time.perf_counter).
+    """
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return {"median_s": statistics.median(times), "min_s": min(times), "times_s": times}
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process so far (MiB; Linux reports ru_maxrss in KiB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def anchor_samples(cfg: DataConfig, root: str | Path | None = None) -> list[dict]:
+    """The three labelled real samples (ANCHORS.md order) as dataset samples (G, N, ...).
+
+    Raises FileNotFoundError naming the folder when ../shared/data/av2_samples is absent.
+    """
+    from .dataset import make_subscenes
+    from .ingest import load_scenario
+
+    cfg = getattr(cfg, "data", cfg)
+    root = Path(root) if root is not None else SHARED_SAMPLES
+    out = []
+    for sid, split in ANCHOR_IDS:
+        d = root / sid
+        if not d.is_dir():
+            raise FileNotFoundError(f"anchor sample {d} not found (the real AV2 samples live in "
+                                    "../shared/data/av2_samples)")
+        out.append(make_subscenes(load_scenario(d, split=split, cfg=cfg), cfg))
+    return out
+
+
+def anchor_batch(cfg, batch: int = 8, root: str | Path | None = None) -> dict:
+    """The anchor batch: samples [0, 1, 2, 0, 1, 2, 0, 1][:batch] (cycled beyond 8), collated."""
+    samples = anchor_samples(cfg, root)
+    return collate([samples[i % 3] for i in range(batch)], getattr(cfg, "data", cfg))
+
+
+def _wide_sample(rng: np.random.Generator, cfg: DataConfig, n: int, m: int, g_count: int) -> dict:
+    """One synthetic sample with n agents and m lanes (every agent and lane real)."""
+    T, F, P = cfg.history_steps, cfg.future_steps, cfg.lane_points
+    G = g_count
+    heading = rng.uniform(-np.pi, np.pi, (G, n, 1))
+    speed = rng.uniform(0.0, 15.0, (G, n, 1))
+    step = cfg.step_seconds * speed * np.concatenate([np.cos(heading), np.sin(heading)], -1)
+    start = rng.uniform(-60, 60, (G, n, 1, 2))
+    t = np.arange(T + F)[None, None, :, None]
+    pos = (start + t * step[:, :, None, :]).astype(np.float32)            # (G, n, T+F, 2)
+    ctr = pos[:, :, T - 1]                                                # (G, n, 2)
+    valid = np.ones((G, n, T), bool)
+    diff = np.zeros((G, n, T, 2), np.float32)
+    diff[:, :, 1:] = pos[:, :, 1:T] - pos[:, :, :T - 1]
+    lane_start = rng.uniform(-100, 100, (G, m, 1, 2))
+    lane_dir = rng.uniform(-np.pi, np.pi, (G, m, 1))
+    u = np.concatenate([np.cos(lane_dir), np.sin(lane_dir)], -1)[:, :, None]
+    lanes = (lane_start + np.arange(P)[None, None, :, None] * u).astype(np.float32)  # (G, m, P, 2)
+    a, b = P // 2 - 1, P // 2
+    return {
+        "x_positions": pos[:, :, :T],
+        "x_positions_diff": diff,
+        "x_velocity_diff": np.zeros((G, n, T), np.float32),
+        "x_angles": np.broadcast_to(heading, (G, n, T)).astype(np.float32),
+        "x_valid": valid,
+        "x_key_valid": valid.any(-1),
+        "x_centers": ctr.astype(np.float32),
+        "x_type": rng.integers(0, 3, (G, n)).astype(np.int32),
+        "lane_positions": lanes,
+        "lane_centers": ((lanes[:, :, a] + lanes[:, :, b]) / 2).astype(np.float32),
+        "lane_angles": np.broadcast_to(lane_dir[..., 0], (G, m)).astype(np.float32),
+        "lane_valid": np.ones((G, m, P), bool),
+        "lane_key_valid": np.ones((G, m), bool),
+        "origin": rng.uniform(-1000, 1000, (G, 2)).astype(np.float32),
+        "theta": rng.uniform(-np.pi, np.pi, G).astype(np.float32),
+        "timestamp": (np.asarray(cfg.split_points, np.float32) * cfg.step_seconds)[:G],
+        "target": (pos[:, :, T:] - ctr[:, :, None]).astype(np.float32),
+        "target_valid": np.ones((G, n, F), bool),
+        "scenario_id": f"wide-{n}-{m}", "focal_track_id": "0", "city": "synthetic",
+        "split": "train",
+    }
+
+
+def wide_samples(cfg, batch: int = 8, seed: int = 0) -> list[dict]:
+    """`batch` samples of widely different sizes: N = 10 .. 80 agents, M = 40 .. 200 lanes
+    (evenly spaced, N ascending, M descending so that no sample is the largest in both)."""
+    cfg = getattr(cfg, "data", cfg)
+    rng = np.random.default_rng(seed)
+    ns = np.linspace(10, 80, batch).round().astype(int)
+    ms = np.linspace(200, 40, batch).round().astype(int)
+    return [_wide_sample(rng, cfg, int(n), int(m), cfg.num_frames) for n, m in zip(ns, ms)]
+
+
+def wide_batch(cfg, batch: int = 8, seed: int = 0) -> dict:
+    """wide_samples collated to one (G, B, ...) batch (N and M padded to their buckets)."""
+    return collate(wide_samples(cfg, batch, seed), getattr(cfg, "data", cfg))
+
+
+def token_counts(batch: dict) -> np.ndarray:
+    """(G, B) int: real tokens (valid agents + valid lanes) per sub-scene and scene."""
+    return batch["x_key_valid"].sum(-1) + batch["lane_key_valid"].sum(-1)
+
+
+def tokens_padded_fraction(batch: dict) -> float:
+    """Share of the padded token grid G * B * (N + M) that is padding (0 = no padding)."""
+    G, B, N = batch["x_key_valid"].shape
+    M = batch["lane_key_valid"].shape[-1]
+    return float(1.0 - token_counts(batch).sum() / (G * B * (N + M)))
+
+
+def llm_flops(cfg: LLMConfig, tokens: int, attn_pairs: int) -> float:
+    """Analytic FLOPs of one forward of the LLM block (all layers; 2 per multiply-add).
+
+    tokens: token rows pushed through the projections and the MLP; attn_pairs: (query, key)
+    pairs scored (B * S * S padded, sum of S_b^2 for per-scene attention, T * T packed).
+    Norms, softmax and bias adds are not counted (under 0.1 %).
+    """
+    H, I, Dh = cfg.hidden_size, cfg.intermediate_size, cfg.head_dim
+    q, kv = cfg.num_heads * Dh, cfg.num_kv_heads * Dh
+    per_token = 2 * H * (q + 2 * kv) + 2 * q * H + 3 * 2 * H * I
+    per_pair = 2 * 2 * q                                     # q k^T and p v, every head
+    return float(len(cfg.layers) * (per_token * tokens + per_pair * attn_pairs))
+
+
+def numpy_matmul_gflops(n: int = 2048, repeat: int = 5) -> float:
+    """fp32 (n, n) @ (n, n) with NumPy's BLAS: GFLOP/s of the median call."""
+    rng = np.random.default_rng(0)
+    a = rng.random((n, n), dtype=np.float32)
+    b = rng.random((n, n), dtype=np.float32)
+    t = time_calls(lambda: a @ b, repeat, warmup=2)["median_s"]
+    return 2.0 * n ** 3 / t / 1e9
+
+
+def synthetic_dataset(cfg, num: int, out_dir: str | Path | None = None, seed: int = 0):
+    """`num` synthetic AV2 scenes written (pmcore.synthetic), preprocessed, as a SceneDataset.
+
+    out_dir: where to put them (default: a new temporary folder, kept for the process).
+    """
+    from .dataset import SceneDataset
+    from .preprocess import preprocess
+    from .synthetic import write_synthetic
+
+    data = getattr(cfg, "data", cfg)
+    root = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="pm_bench_"))
+    write_synthetic(root / "raw", num, seed=seed, split="train")
+    preprocess(root / "raw", root / "npz", workers=1, cfg=data, progress=False)
+    return SceneDataset(root / "npz", data)
+
+
+def loader_throughput(dataset, cfg, batch: int, max_batches: int = 20,
+                      num_workers: int | None = None) -> dict:
+    """Samples per second of BatchLoader (read .npz, sub-scenes, collate), one pass.
+
+    Returns {"samples_per_s", "batches", "shapes": sorted padded (N, M) shapes seen}.
+    """
+    data = getattr(cfg, "data", cfg)
+    loader = BatchLoader(dataset, data, batch_size=batch, shuffle=True, seed=0,
+                         num_workers=num_workers)
+    n = 0
+    shapes = set()
+    t0 = time.perf_counter()
+    for i, b in enumerate(loader.epoch(0)):
+        n += b["x_key_valid"].shape[1]
+        shapes.add((b["x_key_valid"].shape[2], b["lane_key_valid"].shape[2]))
+        if i + 1 >= max_batches:
+            break
+    dt = time.perf_counter() - t0
+    return {"samples_per_s": n / dt if dt > 0 else float("inf"), "batches": i + 1,
+            "shapes": sorted(shapes)}

@@ -1,0 +1,130 @@
+"""A fast forward of the frozen LLM block: token packing, GQA without repeated K/V, weights
+cast once for bfloat16.
+
+`fast_llm(stack, x, kv_valid, pack=True)` computes what `LLMStack(x, kv_valid)` computes on the
+real tokens (padded positions of the result are zero when packing):
+- pack=True: the T real tokens of the whole batch are gathered into one (T, H) matrix, so the
+  projections and the MLP (98 % of the FLOPs) run on real tokens only; attention stays within
+  each scene through a segment mask (T, T).
+- pack=False: the padded (B, S, H) grid, key-padding masked, for comparison.
+- GQA: q is viewed as (B, Hkv, r, S, Dh) and scored against k (B, Hkv, S, Dh) by einsum;
+  K/V are never repeated.
+- compute_dtype "bfloat16": the frozen matrices are cast once and cached on the stack (the
+  cache follows each weight's version counter); matmul inputs and outputs are bfloat16 as under
+  torch.autocast, the residual stream, norms and softmax stay float32.
+
+Shape letters: B batch, S tokens per scene, T packed tokens, H hidden, Hq / Hkv query / key-value
+heads, r = Hq / Hkv, Dh head dim.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+__all__ = ["pack_plan", "pack", "unpack", "segment_mask", "fast_llm", "cast_weights"]
+
+
+def pack_plan(kv_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """kv_valid (B, S) bool -> index (T,) into the flattened (B*S) grid, segment (T,) scene id."""
+    S = kv_valid.shape[1]
+    index = kv_valid.reshape(-1).nonzero().squeeze(1)                  # (T,)
+    return index, torch.div(index, S, rounding_mode="floor")
+
+
+def pack(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """x (B, S, H) -> (T, H), the rows `index` of the flattened grid."""
+    return x.reshape(-1, x.shape[-1]).index_select(0, index)
+
+
+def unpack(y: torch.Tensor, index: torch.Tensor, B: int, S: int) -> torch.Tensor:
+    """y (T, H) -> (B, S, H) with y at `index` and zeros elsewhere (differentiable)."""
+    out = y.new_zeros(B * S, y.shape[-1])
+    return out.index_copy(0, index, y).view(B, S, -1)
+
+
+def segment_mask(segment: torch.Tensor) -> torch.Tensor:
+    """(T,) -> (T, T) bool, True where query and key belong to the same scene."""
+    return segment[:, None] == segment[None, :]
+
+
+def cast_weights(stack, dtype: torch.dtype) -> list[dict]:
+    """Per layer, the frozen tensors in `dtype` (norm weights stay float32); cast once, cached
+    on the stack and refreshed when a weight's version counter changes (load_tensors)."""
+    if dtype == torch.float32:
+        return [_layer_tensors(layer) for layer in stack.layers]
+    cache = stack.__dict__.setdefault("_cast_cache", {})
+    key = (dtype, tuple((p.data_ptr(), p._version) for p in stack.parameters()))
+    if cache.get("key") != key:
+        layers = []
+        for layer in stack.layers:
+            t = _layer_tensors(layer)
+            layers.append({k: (v if k.endswith("norm") or v is None else
+                               v.detach().to(dtype).contiguous()) for k, v in t.items()})
+        cache.clear()
+        cache.update(key=key, layers=layers)
+    return cache["layers"]
+
+
+def _layer_tensors(layer) -> dict:
+    a, m = layer.self_attn, layer.mlp
+    return {"in_norm": layer.input_layernorm.weight, "post_norm": layer.post_attention_layernorm.weight,
+            "q": a.q_proj.weight, "qb": a.q_proj.bias, "k": a.k_proj.weight, "kb": a.k_proj.bias,
+            "v": a.v_proj.weight, "vb": a.v_proj.bias, "o": a.out_proj.weight, "ob": a.out_proj.bias,
+            "gate": m.gate_proj.weight, "up": m.up_proj.weight, "down": m.down_proj.weight}
+
+
+def _rms(x: torch.Tensor, w: torch.Tensor, eps: float) -> torch.Tensor:
+    x32 = x.float()
+    return w * (x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + eps))
+
+
+def _attention(h, w, cfg, allowed, dtype):
+    """h (B, S, H) normed, allowed (B, 1, 1, S, S) or (B, 1, 1, S, 1)-broadcastable bool."""
+    B, S, _ = h.shape
+    Hq, Hkv, Dh = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    r = Hq // Hkv
+    hc = h.to(dtype)
+    q = F.linear(hc, w["q"], w["qb"]).view(B, S, Hkv, r, Dh)                  # (B, S, Hkv, r, Dh)
+    k = F.linear(hc, w["k"], w["kb"]).view(B, S, Hkv, Dh)
+    v = F.linear(hc, w["v"], w["vb"]).view(B, S, Hkv, Dh)
+    s = torch.einsum("bqgrd,bkgd->bgrqk", q, k).float() * Dh ** -0.5         # (B, Hkv, r, S, S)
+    s = s.masked_fill(~allowed, float("-inf"))
+    p = torch.softmax(s, dim=-1).nan_to_num(0.0).to(dtype)                  # empty rows -> 0
+    o = torch.einsum("bgrqk,bkgd->bqgrd", p, v).reshape(B, S, Hq * Dh)      # (B, S, Hq*Dh)
+    return F.linear(o, w["o"], w["ob"])
+
+
+def _layer(x, w, cfg, allowed, dtype):
+    x = x + _attention(_rms(x, w["in_norm"], cfg.rms_eps), w, cfg, allowed, dtype)
+    h = _rms(x, w["post_norm"], cfg.rms_eps).to(dtype)
+    return x + F.linear(F.silu(F.linear(h, w["gate"])) * F.linear(h, w["up"]), w["down"])
+
+
+def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_tokens: bool = True,
+             taps: dict | None = None) -> torch.Tensor:
+    """The LLMStack forward on x (B, S, H) float32, kv_valid (B, S) -> (B, S, H) float32.
+
+    Equal to `stack(x, kv_valid)` on real tokens (float32: to rounding; bfloat16: as
+    autocast). With pack_tokens the padded positions of the result are zero.
+    """
+    cfg = stack.cfg
+    dtype = torch.bfloat16 if cfg.compute_dtype == "bfloat16" else torch.float32
+    B, S, _ = x.shape
+    if kv_valid is None:
+        kv_valid = torch.ones(B, S, dtype=torch.bool, device=x.device)
+    weights = cast_weights(stack, dtype)
+    with torch.autocast(x.device.type, enabled=False):
+        if pack_tokens:
+            index, segment = pack_plan(kv_valid)
+            h = pack(x.float(), index)[None]                                  # (1, T, H)
+            allowed = segment_mask(segment)[None, None, None]                 # (1, 1, 1, T, T)
+        else:
+            h = x.float()
+            allowed = kv_valid[:, None, None, None, :]                        # (B, 1, 1, 1, S)
+        for j, w in enumerate(weights):
+            h = _layer(h, w, cfg, allowed, dtype).float()
+            if taps is not None:
+                taps[f"llm.layers.{j}"] = unpack(h[0], index, B, S) if pack_tokens else h
+        h = _rms(h, stack.norm.weight, cfg.rms_eps)
+        return unpack(h[0], index, B, S) if pack_tokens else h
