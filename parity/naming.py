@@ -168,6 +168,7 @@ def _check_sets(src: set, want: set, what_src: str, what_want: str) -> None:
 def torch_to_jax(torch_model, jax_model, state_dict: dict | None = None) -> dict:
     """Assigns `state_dict` (default: torch_model's) into jax_model in place; returns the
     torch-only buffers {key: array} (BatchNorm num_batches_tracked) for the way back."""
+    import jax.numpy as jnp
     from flax import nnx
 
     table = key_table(torch_model)
@@ -192,7 +193,7 @@ def torch_to_jax(torch_model, jax_model, state_dict: dict | None = None) -> dict
         if tuple(val.shape) != tuple(cur.shape) or val.dtype != cur.dtype:
             raise NamingError(f"{key} {a.shape} {a.dtype} -> {e.path}: expected "
                               f"{tuple(cur.shape)} {cur.dtype}, got {val.shape} {val.dtype}")
-        var.set_value(val.copy())
+        var.set_value(jnp.asarray(val))  # float32 / int: exact
     nnx.update(jax_model, state)
     return torch_only
 
