@@ -130,6 +130,7 @@ class BatchNorm(nn.BatchNorm1d):
     """
 
     sync: bool = False
+    sync_group = None  # a process group of its own, apart from DDP's gradient all-reduces
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         import torch.distributed as dist
@@ -138,11 +139,12 @@ class BatchNorm(nn.BatchNorm1d):
             return super().forward(x)
         from torch.distributed.nn.functional import all_reduce
 
+        grp = self.sync_group or dist.group.WORLD
         n = torch.tensor([float(x.shape[0])], device=x.device, dtype=x.dtype)
-        stats = all_reduce(torch.cat([x.sum(0), n]))                # (C + 1,)
+        stats = all_reduce(torch.cat([x.sum(0), n]), group=grp)     # (C + 1,)
         count = stats[-1].detach()
         mean = stats[:-1] / count                                   # (C,)
-        var = all_reduce(((x - mean) ** 2).sum(0)) / count          # biased, (C,)
+        var = all_reduce(((x - mean) ** 2).sum(0), group=grp) / count  # biased, (C,)
         with torch.no_grad():
             m = self.momentum
             self.running_mean.mul_(1 - m).add_(m * mean.detach())
@@ -152,11 +154,13 @@ class BatchNorm(nn.BatchNorm1d):
         return y * self.weight + self.bias
 
 
-def set_sync_batchnorm(model: nn.Module, sync: bool = True) -> int:
-    """Switches every BatchNorm of `model` to synchronised statistics; returns how many."""
+def set_sync_batchnorm(model: nn.Module, sync: bool = True, group=None) -> int:
+    """Switches every BatchNorm of `model` to synchronised statistics over `group` (default:
+    the world); returns how many."""
     n = 0
     for m in model.modules():
         if isinstance(m, BatchNorm):
             m.sync = sync
+            m.sync_group = group
             n += 1
     return n

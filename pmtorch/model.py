@@ -103,8 +103,9 @@ class PanguMotion(nn.Module):
                 taps: bool = False):
         if train is not None:
             self.train(train)
-        dev = self.actor_type_embed.device
-        f = to_tensors(frame, dev)
+        dev, dt = self.actor_type_embed.device, self.actor_type_embed.dtype
+        f = {k: (v.to(dt) if v.is_floating_point() else v)
+             for k, v in to_tensors(frame, dev).items()}
         missing = [k for k in INPUT_FIELDS if k not in f]
         if missing:
             raise KeyError(f"frame is missing fields {missing}")
@@ -115,16 +116,16 @@ class PanguMotion(nn.Module):
         M, P = f["lane_valid"].shape[1:]
 
         # Agent history (B, N, T, 4) -> (B*N, 4, T) -> (B, N, D), zero for padded agents.
-        x_valid = f["x_valid"].float()
+        x_valid = f["x_valid"].to(dt)
         hist = torch.cat([f["x_positions_diff"], f["x_velocity_diff"][..., None],
                           x_valid[..., None]], dim=-1)
         hist = hist.reshape(B * N, T, -1).transpose(1, 2)
         a_valid = f["x_key_valid"]
-        actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].float()
+        actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
         tap("hist_embed", actor)
 
         # Lanes (B, M, P, 3) -> (B*M, P, 3) -> (B, M, D); padded lanes are encoded too.
-        l_valid = f["lane_valid"].float()[..., None]
+        l_valid = f["lane_valid"].to(dt)[..., None]
         lane_in = torch.cat([f["lane_positions"] * l_valid - f["lane_centers"][:, :, None],
                              l_valid], dim=-1)
         lane = self.lane_embed(lane_in.reshape(B * M, P, -1)).view(B, M, -1)
@@ -170,7 +171,7 @@ class PanguMotion(nn.Module):
             tap("llm_in", h)
             with llm_autocast(dev, cfg.llm.compute_dtype):
                 h = self.llm(h, kv_valid=key_valid, taps=t if taps else None)
-            h = h.float()
+            h = h.to(dt)
             tap("llm", h)
             h = self.llm_out(h)
             tap("llm_out", h)

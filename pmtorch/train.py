@@ -1,0 +1,256 @@
+"""Training and evaluation: steps, the epoch loop, JSONL log, checkpoints, DDP via torchrun.
+
+A batch is the NumPy dict of pmcore.batching.collate ((G, B, ...) arrays + META_FIELDS).
+Data parallelism: `init_distributed` reads torchrun's environment (RANK, WORLD_SIZE,
+LOCAL_RANK), picks the device and the backend (hccl / nccl / gloo); BatchNorm statistics are
+synchronised across processes (layers.BatchNorm), each rank reads its shard of the epoch
+order (pmcore.batching.shard_indices through BatchLoader(rank=, world=)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from pmcore.contract import model_arrays
+from pmcore.metrics import MetricAccumulator
+
+from .checkpoint import BestK, restore_checkpoint, save_checkpoint
+from .device import distributed_backend, select_device
+from .layers import set_sync_batchnorm
+from .loss import clip_loss, others_count
+from .model import to_tensors
+from .optim import clip_gradients, lr_at_epoch, make_optimizer, set_lr
+
+__all__ = ["DistInfo", "init_distributed", "ClipRunner", "wrap_model", "train_step",
+           "run_clip", "evaluate", "fit", "JsonlLog"]
+
+
+@dataclasses.dataclass
+class DistInfo:
+    """rank, world size, local rank and this process's device."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    device: torch.device = dataclasses.field(default_factory=lambda: torch.device("cpu"))
+    message: str = ""
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_request: str = "auto") -> DistInfo:
+    """One process of a torchrun job (or a single process when WORLD_SIZE is unset/1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    device, msg = select_device(device_request, local_rank=local)
+    if world > 1 and not dist.is_initialized():
+        backend = distributed_backend(device)
+        dist.init_process_group(backend=backend, rank=rank, world_size=world)
+        msg += f"; distributed {backend}, rank {rank}/{world}"
+    return DistInfo(rank, world, local, device, msg)
+
+
+class ClipRunner(nn.Module):
+    """The whole clip (G frames with memory) as one forward, so that DDP sees one call."""
+
+    def __init__(self, model, cfg):
+        super().__init__()
+        self.model = model
+        self.cfg = cfg
+
+    def forward(self, arrays: dict, others_denominators=None):
+        return clip_loss(self.model, arrays, self.cfg, others_denominators)
+
+
+def wrap_model(model, info: DistInfo) -> nn.Module:
+    """ClipRunner, inside DistributedDataParallel when world > 1 (BatchNorm synchronised)."""
+    runner = ClipRunner(model, model.cfg)
+    if info.world > 1:
+        # BatchNorm statistics travel on a group of their own, so that their all-reduces
+        # (forward and backward) never interleave with DDP's gradient buckets.
+        set_sync_batchnorm(model, True, dist.new_group(list(range(info.world))))
+        ids = [info.device.index] if info.device.type in ("cuda", "npu") else None
+        runner = nn.parallel.DistributedDataParallel(runner, device_ids=ids)
+    return runner
+
+
+def _arrays(batch: dict, device) -> dict[str, torch.Tensor]:
+    return to_tensors(model_arrays(batch), device)
+
+
+def _global_denominators(arrays: dict, cfg, world: int):
+    """Per frame: global count of valid other-agent targets / world (None on one process)."""
+    if world <= 1:
+        return None
+    counts = torch.stack([others_count({"target_valid": arrays["target_valid"][g]})
+                          for g in range(cfg.data.num_frames)]).double()
+    dist.all_reduce(counts)
+    return [c / world for c in counts]
+
+
+def train_step(runner: nn.Module, optimizer, batch: dict, cfg, info: DistInfo | None = None
+               ) -> dict[str, float]:
+    """zero_grad, clip loss (summed over frames), backward, clip at cfg.train.grad_clip, step."""
+    info = info or DistInfo()
+    model = getattr(runner, "module", runner).model
+    model.train()
+    arrays = _arrays(batch, info.device)
+    dens = _global_denominators(arrays, cfg, info.world)
+    optimizer.zero_grad(set_to_none=True)
+    loss, parts, _ = runner(arrays, dens)
+    loss.backward()
+    params = [p for g in optimizer.param_groups for p in g["params"]]
+    norm = clip_gradients(params, cfg.train.grad_clip)
+    optimizer.step()
+    row = {"loss": loss.detach(), "reg": sum(p["reg"].detach() for p in parts),
+           "cls": sum(p["cls"].detach() for p in parts),
+           "others": sum(p["others"].detach() for p in parts)}
+    vals = torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in row.values()])
+    if info.world > 1:
+        dist.all_reduce(vals)
+        vals /= info.world
+    out = dict(zip(row, vals.tolist()))
+    out["grad_norm"] = norm
+    return out
+
+
+@torch.no_grad()
+def run_clip(model, batch: dict, device=None):
+    """Eval-mode forward over the G frames; returns the last frame's outputs (numpy)."""
+    model.eval()
+    arrays = _arrays(batch, device or model.actor_type_embed.device)
+    memory, out = None, None
+    for g in range(model.cfg.data.num_frames):
+        out, memory = model({k: v[g] for k, v in arrays.items()}, memory)
+    return {k: v.float().cpu().numpy() for k, v in out.items() if torch.is_tensor(v)}
+
+
+def evaluate(model, batches, cfg, info: DistInfo | None = None, on_batch=None) -> dict:
+    """forecast metrics of the last frame's focal agent (pmcore.metrics), summed over ranks."""
+    info = info or DistInfo()
+    acc = MetricAccumulator()
+    for batch in batches:
+        out = run_clip(model, batch, info.device)
+        if on_batch is not None:
+            on_batch(batch, out)
+        if "target" in batch:
+            acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], cfg.eval)
+    if info.world > 1:
+        names, arr = acc.state()
+        t = torch.from_numpy(arr).to(info.device if info.device.type != "cpu" else "cpu")
+        dist.all_reduce(t)
+        acc = MetricAccumulator.from_state(names, t.cpu().numpy())
+    return acc.compute()
+
+
+class JsonlLog:
+    """Appends one JSON object per line (rank 0 only)."""
+
+    def __init__(self, path: Path | None):
+        self.path = path
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(self, row: dict) -> None:
+        if self.path is not None:
+            with open(self.path, "a") as f:
+                f.write(json.dumps(row) + "\n")
+
+
+def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = None,
+        info: DistInfo | None = None, resume: str | Path | None = None, progress: bool = True,
+        echo=print) -> dict:
+    """The epoch loop. The schedule is set per epoch; checkpoints `last` (every epoch and every
+    train.ckpt_every_steps) and the best train.keep_best by validation minADE6.
+
+    train_loader / val_loader: pmcore.batching.BatchLoader (or anything with `.epoch(e)`).
+    Returns {"step", "epoch", "history": [eval rows], "best": path or None}.
+    """
+    info = info or DistInfo()
+    tc = cfg.train
+    model.to(info.device)
+    runner = wrap_model(model, info)
+    opt = make_optimizer(model, tc)
+    out = Path(out_dir) if out_dir is not None else None
+    log = JsonlLog(out / "log.jsonl" if out is not None and info.main else None)
+    best = BestK(out / "checkpoints", tc.keep_best) if out is not None and info.main else None
+    step, start_epoch, skip = 0, 0, 0
+    if resume is not None:
+        side = restore_checkpoint(resume, model, opt)
+        step, start_epoch, skip = side["step"], side["epoch"], side["batch_in_epoch"]
+        echo(f"resumed from {resume} at step {step}, epoch {start_epoch}, batch {skip}")
+
+    def meta(epoch, pos):
+        return {"step": step, "epoch": epoch, "batch_in_epoch": pos, "data_seed": tc.seed,
+                "world": info.world}
+
+    history, done = [], False
+    for epoch in range(start_epoch, tc.epochs):
+        lr = lr_at_epoch(tc, epoch)
+        set_lr(opt, lr)
+        bar = None
+        if progress and info.main:
+            from tqdm import tqdm
+            bar = tqdm(total=len(train_loader), desc=f"epoch {epoch}", leave=False)
+        t0 = time.perf_counter()
+        pos = 0
+        for pos, batch in enumerate(train_loader.epoch(epoch), start=1):
+            if bar is not None:
+                bar.update(1)
+            if epoch == start_epoch and pos <= skip:
+                continue
+            row = train_step(runner, opt, batch, cfg, info)
+            step += 1
+            if bar is not None:
+                bar.set_postfix(loss=f"{row['loss']:.3f}")
+            if step % max(tc.log_every, 1) == 0 or step == 1:
+                log.write({"step": step, "epoch": epoch, "lr": lr, **row,
+                           "time_s": time.perf_counter() - t0})
+            if info.main and out is not None and tc.ckpt_every_steps and \
+                    step % tc.ckpt_every_steps == 0:
+                save_checkpoint(out / "checkpoints" / "last", model, opt, meta(epoch, pos))
+            if tc.max_steps and step >= tc.max_steps:
+                done = True
+                break
+        if bar is not None:
+            bar.close()
+        finished = pos if done else 0
+        next_epoch = epoch if done and pos < len(train_loader) else epoch + 1
+        last_epoch = done or epoch == tc.epochs - 1
+        every = tc.eval_every_epochs
+        if val_loader is not None and ((every and (epoch + 1) % every == 0) or last_epoch):
+            metrics = evaluate(model, val_loader.epoch(0), cfg, info)
+            row = {"step": step, "epoch": epoch, **metrics}
+            history.append(row)
+            log.write(row)
+            echo(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+                          for k, v in row.items()))
+            if best is not None and "minADE6" in metrics:
+                best.consider(metrics["minADE6"], f"step{step:08d}", model, opt,
+                              {**meta(next_epoch, finished if next_epoch == epoch else 0),
+                               "metrics": metrics})
+        if info.main and out is not None:
+            save_checkpoint(out / "checkpoints" / "last", model, opt,
+                            meta(next_epoch, finished if next_epoch == epoch else 0))
+        if done:
+            break
+    if info.main and out is not None and log.path is not None and log.path.exists():
+        try:
+            from pmcore.viz import plot_learning_curve
+            plot_learning_curve(log.path, out / "learning_curve.png")
+        except ValueError as e:
+            echo(f"no learning curve: {e}")
+    return {"step": step, "epoch": epoch, "history": history,
+            "best": str(best.best) if best is not None and best.best else None}

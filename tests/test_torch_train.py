@@ -1,0 +1,165 @@
+"""pmtorch loss, optimiser groups, schedule, frozen block, DDP gradients, training progress."""
+
+import math
+import os
+import socket
+import warnings
+
+import numpy as np
+import pytest
+import torch
+import torch.multiprocessing as mp
+import torch.nn.functional as F
+
+from pmcore.config import load_config
+from pmcore.contract import frame
+from pmtorch.loss import best_mode, clip_loss, frame_loss
+from pmtorch.model import PanguMotion, build_model
+from pmtorch.optim import lr_at_epoch, make_optimizer, param_groups
+from pmtorch.train import ClipRunner, DistInfo, train_step, wrap_model
+from torch_fakes import fake_batch
+
+NO_DROPOUT = ["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
+              "model.agent_drop_path=0.0"]
+
+
+def quiet_build(cfg, **kw):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return build_model(cfg, **kw)
+
+
+@pytest.mark.parametrize("preset,decay,no_decay", [("pangumotion", 2_730_368, 19_025),
+                                                   ("realmotion", 2_881_920, 26_313)])
+def test_weight_decay_groups_equal_anchors(preset, decay, no_decay):
+    with torch.device("meta"):
+        model = PanguMotion(load_config(preset))
+    g = param_groups(model, 0.01)
+    assert sum(p.numel() for p in g[0]["params"]) == decay
+    assert sum(p.numel() for p in g[1]["params"]) == no_decay
+    assert g[0]["weight_decay"] == 0.01 and g[1]["weight_decay"] == 0.0
+    names = set(g[1]["names"])
+    assert {"actor_type_embed", "lane_type_embed", "norm.weight"} <= names
+    assert not any(n.startswith("llm.") for n in g[0]["names"] + g[1]["names"])
+
+
+def test_schedule_matches_spec():
+    tc = load_config("pangumotion").train  # 80 epochs, warmup round(80 * 0.167) = 13
+    assert math.isclose(lr_at_epoch(tc, 0), 1e-3 / 13)
+    assert math.isclose(lr_at_epoch(tc, 12), 1e-3)
+    assert math.isclose(lr_at_epoch(tc, 13), 1e-3)
+    e = 40
+    want = 1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi * (e - 13) / 67))
+    assert math.isclose(lr_at_epoch(tc, e), want)
+    assert lr_at_epoch(tc, 79) < 2e-5
+
+
+def test_frame_loss_by_hand():
+    g = torch.Generator().manual_seed(0)
+    B, N, K, Fs = 3, 4, 6, 60
+    y_hat = torch.randn(B, K, Fs, 2, generator=g) * 3
+    pi = torch.randn(B, K, generator=g)
+    others = torch.randn(B, N - 1, Fs, 2, generator=g)
+    target = torch.randn(B, N, Fs, 2, generator=g) * 3
+    valid = torch.rand(B, N, Fs, generator=g) > 0.3
+    fr = {"target": target.numpy(), "target_valid": valid.numpy()}
+    loss, parts = frame_loss({"y_hat": y_hat, "pi": pi, "y_hat_others": others}, fr)
+
+    def sl1(d):
+        d = d.abs()
+        return torch.where(d < 1, 0.5 * d * d, d - 0.5)
+    reg = cls = 0.0
+    for b in range(B):
+        ade = [sum(float(torch.dist(y_hat[b, k, t], target[b, 0, t])) for t in range(Fs))
+               for k in range(K)]
+        k = int(np.argmin(ade))
+        reg += float(sl1(y_hat[b, k] - target[b, 0]).mean()) / B
+        cls += float(-torch.log_softmax(pi[b], 0)[k]) / B
+    sel = valid[:, 1:]
+    oth = float(sl1(others - target[:, 1:])[sel].mean())
+    assert math.isclose(float(parts["reg"]), reg, rel_tol=1e-5)
+    assert math.isclose(float(parts["cls"]), cls, rel_tol=1e-5)
+    assert math.isclose(float(parts["others"]), oth, rel_tol=1e-5)
+    assert math.isclose(float(loss), reg + cls + oth, rel_tol=1e-5)
+    assert torch.equal(best_mode(y_hat, target[:, 0]),
+                       torch.linalg.norm(y_hat - target[:, :1], dim=-1).sum(-1).argmin(-1))
+
+
+def test_frozen_block_unchanged_and_not_optimised():
+    cfg = load_config("tiny")
+    model = quiet_build(cfg)
+    frozen = {k: v.clone() for k, v in model.llm.state_dict().items()}
+    opt = make_optimizer(model, cfg.train)
+    in_opt = {id(p) for g in opt.param_groups for p in g["params"]}
+    assert not any(id(p) in in_opt for p in model.llm.parameters())
+    runner = ClipRunner(model, cfg)
+    before = model.llm_in.weight.clone()
+    for s in range(3):
+        train_step(runner, opt, fake_batch(cfg, seed=s), cfg)
+        assert not model.llm.training
+    for k, v in model.llm.state_dict().items():
+        assert torch.equal(v, frozen[k]), k
+        assert model.llm.get_parameter(k).grad is None
+    assert not torch.equal(before, model.llm_in.weight)  # gradients pass through the block
+    assert all(len(opt.state[p]) == 0 for p in model.llm.parameters())
+
+
+def _grads(model):
+    return {n: p.grad.detach().clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+def _ddp_worker(rank, world, port, overrides, batch, out_path):
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    try:
+        torch.set_num_threads(1)
+        cfg = load_config("tiny", overrides)
+        model = quiet_build(cfg).double()
+        info = DistInfo(rank, world, rank, torch.device("cpu"))
+        runner = wrap_model(model, info)
+        opt = make_optimizer(model, cfg.train)
+        B = batch["origin"].shape[1]
+        lo, hi = rank * B // world, (rank + 1) * B // world
+        shard = {k: v[:, lo:hi] for k, v in batch.items()}
+        row = train_step(runner, opt, shard, cfg, info)
+        if rank == 0:
+            arrays = {"loss": np.array(row["loss"])}
+            arrays.update({f"grad/{k}": v.numpy() for k, v in _grads(model).items()})
+            arrays.update({f"state/{k}": v.numpy() for k, v in model.state_dict().items()})
+            np.savez(out_path, **arrays)
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_ddp_two_processes_equal_single_process(tmp_path):
+    """DDP (gloo, synchronised BatchNorm, global others-loss count) on two halves of a batch
+    gives the single-process gradients of the whole batch. Float64: in float32 the lane
+    encoder's BatchNorm backward amplifies summation-order rounding to ~1e-3 relative (the
+    float64 run agrees to 1e-15), which would hide logic errors behind noise."""
+    overrides = NO_DROPOUT + ["model.trajectory_stream=true"]
+    cfg = load_config("tiny", overrides)
+    batch = fake_batch(cfg, B=4, N=5, M=7, n_valid=[5, 2, 4, 3], m_valid=[7, 3, 5, 6], seed=5)
+    model = quiet_build(cfg).double()
+    opt = make_optimizer(model, cfg.train)
+    row = train_step(ClipRunner(model, cfg), opt, batch, cfg)
+    ref_grads, ref_state = _grads(model), model.state_dict()
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "rank0.npz"
+    mp.start_processes(_ddp_worker, args=(2, port, overrides, batch, str(out)), nprocs=2,
+                       join=True, start_method="spawn")
+    with np.load(out, allow_pickle=False) as z:
+        loss = float(z["loss"])
+        grads = {k[5:]: z[k] for k in z.files if k.startswith("grad/")}
+        state = {k[6:]: z[k] for k in z.files if k.startswith("state/")}
+    assert math.isclose(loss, row["loss"], rel_tol=1e-12)
+    assert set(grads) == set(ref_grads)
+    err = {k: float(np.abs(grads[k] - ref_grads[k].numpy()).max()) for k in grads}
+    worst = max(err.values())
+    assert worst < 1e-6, sorted(err.items(), key=lambda kv: -kv[1])[:8]
+    for k in ("lane_embed.first_conv.norm.running_mean", "lane_embed.second_conv.norm.running_var"):
+        np.testing.assert_allclose(state[k], ref_state[k].numpy(), atol=1e-6, rtol=1e-6)
+    worst_p = max(float(np.abs(state[k] - ref_state[k].numpy()).max()) for k in state)
+    assert worst_p < 1e-6, worst_p
