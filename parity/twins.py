@@ -41,3 +41,31 @@ def jax_to_torch_model(jax_model, cfg, torch_only: dict | None = None):
     naming.jax_to_torch(jax_model, t, torch_only)
     t.llm_sha256 = getattr(jax_model, "llm_identity", "")
     return t
+
+
+def _jax_checkpoint():
+    try:
+        from pmjax import checkpoint
+    except ModuleNotFoundError:
+        raise ValueError("pmjax/checkpoint.py is not written yet: torch <-> jax checkpoint "
+                         "conversion needs its save/restore functions") from None
+    return checkpoint
+
+
+def save_jax_checkpoint(torch_model, dst, meta: dict):
+    """Writes torch_model's values as a pmjax checkpoint at `dst` (pmjax.checkpoint)."""
+    ck = _jax_checkpoint()
+    j, _ = torch_to_jax_model(torch_model)
+    return ck.save_checkpoint(dst, j, None, meta=meta)
+
+
+def torch_ckpt_to_jax(src, dst):
+    """`parity convert torch2jax SRC DST`: see save_jax_checkpoint."""
+    _jax_checkpoint()
+    raise NotImplementedError("torch2jax checkpoint conversion awaits pmjax.checkpoint")
+
+
+def jax_ckpt_to_torch(src, dst):
+    """`parity convert jax2torch SRC DST`."""
+    _jax_checkpoint()
+    raise NotImplementedError("jax2torch checkpoint conversion awaits pmjax.checkpoint")
