@@ -25,7 +25,7 @@ from .config import Config, DataConfig, LLMConfig
 __all__ = [
     "ANCHOR_IDS", "ANCHOR_ORDER", "SHARED_SAMPLES", "BENCH_KEYS", "time_calls", "peak_rss_mb",
     "anchor_samples", "anchor_batch", "wide_samples", "wide_batch", "tokens_padded_fraction",
-    "token_counts", "llm_flops", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
+    "token_counts", "llm_flops", "CycledDataset", "anchor_dataset", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
     "bench_config",
 ]
 
@@ -95,6 +95,46 @@ def anchor_batch(cfg, batch: int = 8, root: str | Path | None = None) -> dict:
     """The anchor batch: samples [0, 1, 2, 0, 1, 2, 0, 1][:batch] (cycled beyond 8), collated."""
     samples = anchor_samples(cfg, root)
     return collate([samples[i % 3] for i in range(batch)], getattr(cfg, "data", cfg))
+
+
+class CycledDataset:
+    """A view of `dataset` whose item i is dataset[order[i % len(order)]], `length` items."""
+
+    def __init__(self, dataset, order, length: int):
+        self.dataset, self.order, self.length = dataset, list(order), int(length)
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __getitem__(self, i: int) -> dict:
+        return self.dataset[self.order[i % len(self.order)]]
+
+
+def anchor_dataset(cfg, length: int = 160, root: str | Path | None = None,
+                   out_dir: str | Path | None = None) -> CycledDataset:
+    """The three anchor scenarios preprocessed to .npz (a temporary folder by default) and read
+    back through SceneDataset, cycled in ANCHOR_ORDER to `length` items (for loader timing)."""
+    from .dataset import SceneDataset
+    from .preprocess import preprocess
+
+    data = getattr(cfg, "data", cfg)
+    src = Path(root) if root is not None else SHARED_SAMPLES
+    work = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="pm_anchor_"))
+    raw = work / "raw"
+    raw.mkdir(parents=True, exist_ok=True)
+    for sid, _ in ANCHOR_IDS:
+        if not (src / sid).is_dir():
+            raise FileNotFoundError(f"anchor sample {src / sid} not found")
+        (raw / sid).mkdir(exist_ok=True)
+        for f in (src / sid).iterdir():       # file links: rglob does not enter linked folders
+            if not (raw / sid / f.name).exists():
+                (raw / sid / f.name).symlink_to(f.resolve())
+    preprocess(raw, work / "npz", workers=1, cfg=data, progress=False, split="train")
+    ds = SceneDataset(work / "npz", data)
+    pos = {Path(ds.path(i)).stem: i for i in range(len(ds))}
+    ids = [sid for sid, _ in ANCHOR_IDS]
+    by_id = [next(i for stem, i in pos.items() if sid in stem) for sid in ids]
+    return CycledDataset(ds, [by_id[k] for k in ANCHOR_ORDER], length)
 
 
 def _wide_sample(rng: np.random.Generator, cfg: DataConfig, n: int, m: int, g_count: int) -> dict:

@@ -30,7 +30,8 @@ from pmjax.layers import Frozen
 
 __all__ = ["PACK_BUCKETS", "PACK_MULTIPLE", "pack_sizes", "fast_llm", "store_frozen"]
 
-PACK_BUCKETS = 8      # packed sizes per grid: k / PACK_BUCKETS of B * S, k = 1 .. PACK_BUCKETS
+PACK_BUCKETS = 4      # packed sizes per grid: k / PACK_BUCKETS of B * S, k = 1 .. PACK_BUCKETS
+                      # (each size is one more compiled copy of the block; 4 keeps compile short)
 PACK_MULTIPLE = 16    # each rounded up to a multiple of this
 
 
@@ -103,20 +104,29 @@ def _layers(h, weights, eps, heads, allowed, dtype, taps=None, emit=None):
     return h
 
 
-def _packed(T, eps, heads, dtype, x, kv_valid, weights, norm):
-    """One branch: the first T real tokens of the flattened grid; returns (B, S, H)."""
-    B, S, H = x.shape
+def _plan(kv_valid):
+    """kv_valid (B, S) -> index (B*S,): the real tokens' grid positions in order, then B*S
+    (a zero row); dest (B*S,): each grid position's packed slot (B*S for padding)."""
     flat = kv_valid.reshape(-1)
-    index = jnp.nonzero(flat, size=T, fill_value=B * S)[0]                     # (T,)
-    slot = index < B * S
-    segment = jnp.where(slot, index // S, -1)
+    n = flat.shape[0]
+    slot = jnp.cumsum(flat.astype(jnp.int32)) - 1
+    dest = jnp.where(flat, slot, n)
+    index = jnp.full((n,), n, jnp.int32).at[dest].set(jnp.arange(n, dtype=jnp.int32), mode="drop")
+    return index, dest
+
+
+def _packed(T, eps, heads, dtype, x, index, dest, weights, norm):
+    """One branch: the first T slots of the plan (all real tokens fit); returns (B, S, H)."""
+    B, S, H = x.shape
+    idx = index[:T]                                                            # (T,)
+    slot = idx < B * S
+    segment = jnp.where(slot, idx // S, -1)
     allowed = (segment[:, None] == segment[None, :]) & slot[None, :]           # (T, T)
     rows = jnp.concatenate([x.reshape(B * S, H), jnp.zeros((1, H), x.dtype)])
-    h = rows[index][None].astype(jnp.float32)                                  # (1, T, H)
+    h = rows[idx][None].astype(jnp.float32)                                    # (1, T, H)
     h = _layers(h, weights, eps, heads, allowed[None, None, None], dtype)
-    h = _rms(h, norm, eps)[0]
-    out = jnp.zeros((B * S + 1, H), jnp.float32).at[index].set(h)
-    return out[:B * S].reshape(B, S, H)
+    h = jnp.concatenate([_rms(h, norm, eps)[0], jnp.zeros((1, H), jnp.float32)])  # (T+1, H)
+    return h[jnp.minimum(dest, T)].reshape(B, S, H)
 
 
 def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | None = None):
@@ -141,5 +151,6 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
     sizes = pack_sizes(B * S)
     count = jnp.sum(kv_valid)
     branch = jnp.searchsorted(jnp.asarray(sizes), count)                       # first size >= count
+    index, dest = _plan(kv_valid)
     fns = [functools.partial(_packed, T, eps, heads, dtype) for T in sizes]
-    return jax.lax.switch(branch, fns, x, kv_valid, weights, norm)
+    return jax.lax.switch(branch, fns, x, index, dest, weights, norm)

@@ -1,0 +1,254 @@
+"""`pmjax bench`: training throughput, compile time, latency, the LLM block's achieved rate.
+
+`run_bench(cfg, batch, steps, data, synthetic) -> dict` with pmcore.bench.BENCH_KEYS and the
+details below. Train batch: `data` a folder of preprocessed scenes (index.json), else
+`synthetic` N synthetic scenes, else (both empty, or data == "anchor") the anchor batch of
+ANCHORS.md (three labelled real samples repeated [0, 1, 2, 0, 1, 2, 0, 1]).
+
+Method (as ANCHORS.md): 2 warm-up calls, then the median of `steps` calls, each blocked until
+ready. compile_s: the first train step's time minus the median step (tracing + XLA compile).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from pmcore import bench as pb
+from pmcore.contract import frame, model_arrays
+
+from .llm import LLMStack
+from .model import build_model
+from .packing import fast_llm, store_frozen
+
+
+class _PackedStack(LLMStack):
+    """LLMStack whose forward is packing.fast_llm (packed), for llm.pack_tokens = true."""
+
+    def __call__(self, x, kv_valid=None, taps=None):
+        return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps)
+
+
+__all__ = ["run_bench", "matmul_gflops", "llm_block_bench", "select_batch", "forward_fns",
+           "compiled_shapes"]
+
+
+def matmul_gflops(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> float:
+    """jnp.matmul of (n, n) normal matrices under jit, 3 warm-ups, median: GFLOP/s."""
+    ka, kb = jax.random.split(jax.random.key(0))
+    a = jax.random.normal(ka, (n, n)).astype(dtype)
+    b = jax.random.normal(kb, (n, n)).astype(dtype)
+    mm = jax.jit(jnp.matmul)
+    t = pb.time_calls(lambda: mm(a, b).block_until_ready(), repeat, warmup=3)["median_s"]
+    return 2.0 * n ** 3 / t / 1e9
+
+
+def select_batch(cfg, batch: int, data, synthetic) -> tuple[dict, object, str]:
+    """(collated train batch, dataset for the loader timing, source label)."""
+    from pmcore.batching import collate
+
+    if data and data != "anchor":
+        from pmcore.dataset import SceneDataset
+        ds = SceneDataset(data, cfg.data)
+    elif synthetic:
+        ds = pb.synthetic_dataset(cfg, int(synthetic))
+    else:
+        return pb.anchor_batch(cfg, batch), pb.anchor_dataset(cfg), "anchor"
+    label = f"data:{data}" if data else f"synthetic:{synthetic}"
+    return collate([ds[i % len(ds)] for i in range(batch)], cfg.data), ds, label
+
+
+def forward_fns(model):
+    """(jitted first-frame forward, jitted forward with memory), eval mode: f(state, frame[, mem])."""
+    graphdef, _ = nnx.split(model)
+
+    @jax.jit
+    def first(state, f):
+        out, mem = nnx.merge(graphdef, state)(f, None)
+        return out, mem
+
+    @jax.jit
+    def step(state, f, mem):
+        out, new = nnx.merge(graphdef, state)(f, mem)
+        return out, new
+
+    return first, step
+
+
+def _block(tree):
+    return jax.tree.map(lambda a: a.block_until_ready(), tree)
+
+
+def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
+    """(three-frame clip ms, one sub-scene with memory ms), eval, medians (compiled first)."""
+    _, state = nnx.split(model)
+    first, step = forward_fns(model)
+    G = arrays["x_key_valid"].shape[0]
+    frames = [{k: jnp.asarray(v) for k, v in frame(arrays, g).items()} for g in range(G)]
+
+    def clip():
+        out, mem = first(state, frames[0])
+        for f in frames[1:]:
+            out, mem = step(state, f, mem)
+        return _block(out)
+
+    clip_t = pb.time_calls(clip, repeat)["median_s"]
+    _, mem = first(state, frames[0])
+    g = min(1, G - 1)
+    step_t = pb.time_calls(lambda: _block(step(state, frames[g], mem)), repeat)["median_s"]
+    return clip_t * 1e3, step_t * 1e3
+
+
+def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
+    """Times the frozen block alone on a frame's token grid, three ways (each jitted): the
+    model's LLMStack, the fast forward on the padded grid, and packed. Each: {"ms_p50",
+    "compile_s", "gflop" (executed, analytic), "gflops_per_s", "useful_gflops_per_s"}."""
+    kv = jnp.asarray(np.concatenate([frame_arrays["x_key_valid"],
+                                     frame_arrays["lane_key_valid"]], 1))
+    B, S = kv.shape
+    x = jax.random.normal(jax.random.key(0), (B, S, cfg.llm.hidden_size))
+    per_scene = np.asarray(kv.sum(1), np.int64)
+    T = int(per_scene.sum())
+    Tb = min(t for t in _pack_sizes(B * S) if t >= T)
+    useful = pb.llm_flops(cfg.llm, T, int((per_scene ** 2).sum()))
+    graphdef, state = nnx.split(model.llm)
+
+    def make(kind):
+        @jax.jit
+        def f(state, x, kv):
+            stack = nnx.merge(graphdef, state)
+            if kind == "model":  # LLMStack's own forward, whatever pack_tokens says
+                return _plain_llm(stack, x, kv)
+            return fast_llm(stack, x, kv, pack_tokens=kind == "fast_packed")
+        return f
+
+    flops = {"model": pb.llm_flops(cfg.llm, B * S, B * S * S),
+             "fast_padded": pb.llm_flops(cfg.llm, B * S, B * S * S),
+             "fast_packed": pb.llm_flops(cfg.llm, Tb, Tb * Tb)}
+    out = {}
+    for kind, fl in flops.items():
+        if ways is not None and kind not in ways:
+            continue
+        f = make(kind)
+        t0 = time.perf_counter()
+        f.lower(state, x, kv).compile()
+        c = time.perf_counter() - t0
+        t = pb.time_calls(lambda: f(state, x, kv).block_until_ready(), repeat, warmup=2)["median_s"]
+        out[kind] = {"ms_p50": t * 1e3, "compile_s": c, "gflop": fl / 1e9,
+                     "gflops_per_s": fl / t / 1e9, "useful_gflops_per_s": useful / t / 1e9}
+    if "fast_packed" in out:
+        out["fast_packed"].update(tokens=T, packed_size=Tb)
+    return out
+
+
+def _plain_llm(stack, x, kv):
+    if stack.compute_dtype == "bfloat16":
+        return stack._bf16(x, kv, None)
+    for layer in stack.layers:
+        x = layer(x, kv_valid=kv)
+    return stack.norm(x)
+
+
+def _use_fast_llm(model, cfg) -> bool:
+    """With llm.pack_tokens, route the model's LLMStack through packing.fast_llm (a subclass
+    whose __call__ is the packed forward, unless LLMStack handles pack_tokens itself)."""
+    if not (cfg.llm.enabled and cfg.llm.pack_tokens):
+        return False
+    if not getattr(LLMStack, "handles_pack_tokens", False):
+        model.llm.__class__ = _PackedStack
+    return True
+
+
+def _pack_sizes(total):
+    from .packing import pack_sizes
+    return pack_sizes(total)
+
+
+def compiled_shapes(jitted) -> int | None:
+    """Number of compiled variants in a jax.jit function's cache (None if not exposed)."""
+    size = getattr(jitted, "_cache_size", None)
+    return int(size()) if callable(size) else None
+
+
+def _train(model, cfg, batch: dict, repeat: int) -> dict:
+    """Times pmjax.train's jitted step on `batch`: {"median_s", "compile_s", "shapes"}."""
+    from . import train as jt
+
+    state = jt.create_train_state(model, cfg)
+    step = jt.make_train_step(cfg)
+    arrays = {k: jnp.asarray(v) for k, v in model_arrays(batch).items()}
+    key = jax.random.key(0)
+    t0 = time.perf_counter()
+    state, metrics = step(state, arrays, key)
+    _block(metrics)
+    first = time.perf_counter() - t0
+    holder = {"state": state}
+
+    def run():
+        holder["state"], m = step(holder["state"], arrays, key)
+        _block(m)
+
+    t = pb.time_calls(run, repeat, warmup=1)
+    return {"median_s": t["median_s"], "compile_s": max(0.0, first - t["median_s"]),
+            "shapes": compiled_shapes(step)}
+
+
+def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
+              loader_batches: int = 20, quick: bool = False) -> dict:
+    """The bench report (see module doc); every timing in one process.
+
+    quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
+    """
+    cfg = pb.bench_config(cfg)
+    load0 = os.getloadavg()[0]
+    t_start = time.time()
+    batch_np, dataset, source = select_batch(cfg, batch, data, synthetic)
+    arrays = model_arrays(batch_np)
+    model = build_model(cfg, seed=0)
+    if _use_fast_llm(model, cfg) and cfg.llm.compute_dtype == "bfloat16":
+        store_frozen(model.llm, jnp.bfloat16)
+    repeat = max(1, steps)
+    train = _train(model, cfg, batch_np, repeat)
+    one = {k: v[:, :1] for k, v in arrays.items()}
+    infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
+    G = arrays["x_key_valid"].shape[0]
+    way = "fast_packed" if cfg.llm.pack_tokens else "model"
+    llm = llm_block_bench(model, cfg, frame(arrays, G - 1), max(2, repeat // 2),
+                          [way] if quick else None) if cfg.llm.enabled else {}
+    chosen = llm.get(way, {})
+    loader = pb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
+    mm = 512 if quick else 2048
+    report = {
+        "train_samples_per_s": batch / train["median_s"],
+        "train_step_ms_p50": train["median_s"] * 1e3,
+        "infer_ms_p50": infer_ms,
+        "stream_step_ms_p50": stream_ms,
+        "compile_s": train["compile_s"],
+        "compiled_shapes": train["shapes"],
+        "peak_rss_mb": pb.peak_rss_mb(),
+        "llm_gflops_per_s": chosen.get("gflops_per_s"),
+        "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
+        "llm_block": llm,
+        "matmul_gflops_per_s": matmul_gflops(mm),
+        "matmul_bf16_gflops_per_s": matmul_gflops(mm, dtype=jnp.bfloat16),
+        "numpy_matmul_gflops_per_s": pb.numpy_matmul_gflops(mm),
+        "matmul_n": mm,
+        "tokens_padded_fraction": pb.tokens_padded_fraction(batch_np),
+        "loader_samples_per_s": loader["samples_per_s"],
+        "loader_shapes": loader["shapes"],
+        "framework": f"jax {jax.__version__}", "devices": [str(d) for d in jax.devices()],
+        "config": cfg.name, "llm_kind": cfg.llm.kind, "compute_dtype": cfg.llm.compute_dtype,
+        "pack_tokens": cfg.llm.pack_tokens, "batch": batch, "steps": repeat, "source": source,
+        "shape_GBNM": list(arrays["x_key_valid"].shape) + [arrays["lane_key_valid"].shape[-1]],
+        "loadavg_1m_start": load0, "loadavg_1m_end": os.getloadavg()[0],
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
+        "wall_s": time.time() - t_start,
+    }
+    if not cfg.llm.enabled:
+        report["llm_note"] = "llm.kind = none: no LLM block"
+    return report

@@ -1,0 +1,198 @@
+"""`pmtorch bench`: training throughput, latency, the LLM block's achieved rate, memory.
+
+`run_bench(cfg, batch, steps, data, synthetic) -> dict` with pmcore.bench.BENCH_KEYS and the
+details below. Train batch: `data` a folder of preprocessed scenes (index.json), else
+`synthetic` N synthetic scenes, else (both empty, or data == "anchor") the anchor batch of
+ANCHORS.md (three labelled real samples repeated [0, 1, 2, 0, 1, 2, 0, 1]).
+
+Method (as ANCHORS.md): 2 warm-up calls, then the median of `steps` calls; the train step is
+pmtorch.train.train_step (zero_grad, clip loss over G frames, backward, clip, AdamW step).
+torch runs eagerly, so compile_s is 0 (`compile_note` says so).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import time
+
+import numpy as np
+import torch
+
+from pmcore import bench as pb
+from pmcore.contract import frame, model_arrays
+
+from .model import build_model, to_tensors
+from .optim import make_optimizer
+from .packing import fast_llm
+from .train import DistInfo, train_step, wrap_model
+
+__all__ = ["run_bench", "set_threads", "matmul_gflops", "llm_block_bench", "select_batch"]
+
+
+def set_threads(n: int | None = None) -> int:
+    """Intra-op threads = every core of this process's CPU set (or n); returns the count."""
+    n = n or len(os.sched_getaffinity(0))
+    torch.set_num_threads(n)
+    return n
+
+
+def matmul_gflops(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> float:
+    """torch.mm(a, b, out=c) on (n, n) randn matrices, 3 warm-ups, median: GFLOP/s."""
+    g = torch.Generator().manual_seed(0)
+    a = torch.randn(n, n, generator=g).to(dtype)
+    b = torch.randn(n, n, generator=g).to(dtype)
+    c = torch.empty(n, n, dtype=dtype)
+    t = pb.time_calls(lambda: torch.mm(a, b, out=c), repeat, warmup=3)["median_s"]
+    return 2.0 * n ** 3 / t / 1e9
+
+
+def select_batch(cfg, batch: int, data, synthetic) -> tuple[dict, object, str]:
+    """(collated train batch, SceneDataset or None for the loader timing, source label)."""
+    if data and data != "anchor":
+        from pmcore.dataset import SceneDataset
+
+        ds = SceneDataset(data, cfg.data)
+        return _first_batch(ds, cfg, batch), ds, f"data:{data}"
+    if synthetic:
+        ds = pb.synthetic_dataset(cfg, int(synthetic))
+        return _first_batch(ds, cfg, batch), ds, f"synthetic:{synthetic}"
+    return pb.anchor_batch(cfg, batch), pb.anchor_dataset(cfg), "anchor"
+
+
+def _first_batch(ds, cfg, batch: int) -> dict:
+    from pmcore.batching import collate
+
+    return collate([ds[i % len(ds)] for i in range(batch)], cfg.data)
+
+
+def _llm_input(cfg, frame_arrays: dict, seed: int = 0):
+    """A (B, S, H) input with the frame's token validity (B, S) for the LLM block alone."""
+    kv = np.concatenate([frame_arrays["x_key_valid"], frame_arrays["lane_key_valid"]], 1)
+    g = torch.Generator().manual_seed(seed)
+    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=g)
+    return x, torch.from_numpy(kv)
+
+
+def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
+    """Times the frozen block alone (no grad) on a frame's token grid, three ways: the model's
+    LLMStack (bf16 by autocast), the fast forward on the padded grid, and packed.
+
+    Each: {"ms_p50", "gflop" (executed, analytic), "gflops_per_s", "useful_gflops_per_s"
+    (FLOPs of real tokens with per-scene attention / time)}.
+    """
+    from .device import llm_autocast
+
+    x, kv = _llm_input(cfg, frame_arrays)
+    B, S = kv.shape
+    per_scene = kv.sum(1).long()
+    T = int(per_scene.sum())
+    useful = pb.llm_flops(cfg.llm, T, int((per_scene ** 2).sum()))
+    stack = model.llm
+
+    def base():  # LLMStack's own forward (layers, then the unit norm), whatever pack_tokens says
+        with llm_autocast("cpu", cfg.llm.compute_dtype):
+            h = x
+            for layer in stack.layers:
+                h = layer(h, kv_valid=kv)
+            stack.norm(h)
+
+    ways_wanted = ways
+    ways = {"model": (base, pb.llm_flops(cfg.llm, B * S, B * S * S)),
+            "fast_padded": (lambda: fast_llm(stack, x, kv, pack_tokens=False),
+                            pb.llm_flops(cfg.llm, B * S, B * S * S)),
+            "fast_packed": (lambda: fast_llm(stack, x, kv, pack_tokens=True),
+                            pb.llm_flops(cfg.llm, T, T * T))}
+    out = {}
+    with torch.no_grad():
+        for name, (fn, flops) in ways.items():
+            if ways_wanted is not None and name not in ways_wanted:
+                continue
+            t = pb.time_calls(fn, repeat, warmup=2)["median_s"]
+            out[name] = {"ms_p50": t * 1e3, "gflop": flops / 1e9, "gflops_per_s": flops / t / 1e9,
+                         "useful_gflops_per_s": useful / t / 1e9}
+    return out
+
+
+def _use_fast_llm(model, cfg) -> bool:
+    """With llm.pack_tokens, route the model's LLMStack through packing.fast_llm."""
+    if not (cfg.llm.enabled and cfg.llm.pack_tokens):
+        return False
+    stack = model.llm
+    if not getattr(stack, "handles_pack_tokens", False):
+        stack.forward = lambda x, kv_valid=None, taps=None: fast_llm(stack, x, kv_valid, True, taps)
+    return True
+
+
+def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
+    """(three-frame clip ms, one sub-scene with memory ms), eval, no grad, medians."""
+    G = arrays["x_key_valid"].shape[0]
+    frames = [to_tensors(frame(arrays, g)) for g in range(G)]
+    model.eval()
+    with torch.no_grad():
+        def clip():
+            memory = None
+            for f in frames:
+                _, memory = model(f, memory)
+        clip_t = pb.time_calls(clip, repeat)["median_s"]
+        _, memory = model(frames[0], None)
+        g = min(1, G - 1)
+        step_t = pb.time_calls(lambda: model(frames[g], memory), repeat)["median_s"]
+    return clip_t * 1e3, step_t * 1e3
+
+
+def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
+              loader_batches: int = 20, quick: bool = False) -> dict:
+    """The bench report (see module doc); every timing in one process.
+
+    quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
+    """
+    cfg = pb.bench_config(cfg)
+    threads = set_threads()
+    load0 = os.getloadavg()[0]
+    t_start = time.time()
+    arrays_batch, dataset, source = select_batch(cfg, batch, data, synthetic)
+    arrays = model_arrays(arrays_batch)
+    model = build_model(cfg, seed=0)
+    fast = _use_fast_llm(model, cfg)
+    runner = wrap_model(model, DistInfo())
+    opt = make_optimizer(model, cfg.train)
+    repeat = max(1, steps)
+
+    train_t = pb.time_calls(lambda: train_step(runner, opt, arrays_batch, cfg), repeat)
+    one = {k: v[:, :1] for k, v in arrays.items()}                       # batch 1, first scene
+    infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
+    way = "fast_packed" if fast else "model"
+    llm = llm_block_bench(model, cfg, frame(arrays, arrays["x_key_valid"].shape[0] - 1),
+                          max(2, repeat // 2), [way] if quick else None) if cfg.llm.enabled else {}
+    chosen = llm.get(way, {})
+    loader = pb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
+    mm = 512 if quick else 2048
+    report = {
+        "train_samples_per_s": batch / train_t["median_s"],
+        "train_step_ms_p50": train_t["median_s"] * 1e3,
+        "infer_ms_p50": infer_ms,
+        "stream_step_ms_p50": stream_ms,
+        "compile_s": 0.0,
+        "compile_note": "torch eager: nothing is compiled",
+        "peak_rss_mb": pb.peak_rss_mb(),
+        "llm_gflops_per_s": chosen.get("gflops_per_s"),
+        "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
+        "llm_block": llm,
+        "matmul_gflops_per_s": matmul_gflops(mm),
+        "matmul_bf16_gflops_per_s": matmul_gflops(mm, dtype=torch.bfloat16),
+        "matmul_n": mm,
+        "tokens_padded_fraction": pb.tokens_padded_fraction(arrays_batch),
+        "loader_samples_per_s": loader["samples_per_s"],
+        "loader_shapes": loader["shapes"],
+        "framework": f"torch {torch.__version__}", "threads": threads,
+        "config": cfg.name, "llm_kind": cfg.llm.kind, "compute_dtype": cfg.llm.compute_dtype,
+        "pack_tokens": cfg.llm.pack_tokens, "batch": batch, "steps": repeat, "source": source,
+        "shape_GBNM": list(arrays["x_key_valid"].shape) + [arrays["lane_key_valid"].shape[-1]],
+        "loadavg_1m_start": load0, "loadavg_1m_end": os.getloadavg()[0],
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
+        "wall_s": time.time() - t_start,
+    }
+    if not cfg.llm.enabled:
+        report["llm_note"] = "llm.kind = none: no LLM block"
+    return report

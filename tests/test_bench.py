@@ -1,0 +1,188 @@
+"""Benchmarks (issue 6): report keys of both twins' run_bench, the packed LLM block against the
+padded one, bfloat16 against float32, and the framework-free helpers against hand counts."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pmcore import bench as pb
+from pmcore.config import load_config
+from pmcore.llm_weights import random_llm_weights
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
+# bfloat16 has an 8-bit mantissa (relative rounding 2^-9 per op); through one layer and the
+# unit RMSNorm the outputs (unit scale) stay within these bounds of float32.
+BF16_MAX_ABS = 0.1
+BF16_REL = 3e-2
+
+
+def _tiny(**llm):
+    cfg = pb.bench_config(load_config("tiny"))
+    return cfg.replace(llm=dataclasses.replace(cfg.llm, **llm)) if llm else cfg
+
+
+def _check_report(r: dict, compiled: bool):
+    for k in pb.BENCH_KEYS:
+        assert k in r, k
+        if k == "compile_s" and not compiled:
+            assert r[k] == 0.0
+        else:
+            assert r[k] is not None and r[k] > 0, (k, r[k])
+    assert 0 < r["tokens_padded_fraction"] < 1
+
+
+# ------------------------------------------------------------------ helpers (framework-free)
+def test_llm_flops_matches_hand_count():
+    llm = load_config("pangumotion").llm
+    # ANCHORS.md: about 70.8 MFLOP per token and frame in the Pangu layer. By hand:
+    # q 1536x1536, k and v 1536x768, o 1536x1536, gate/up/down 1536x6144, 2 FLOPs per MAC.
+    per_token = 2 * (1536 * 1536 + 2 * 1536 * 768 + 1536 * 1536 + 3 * 1536 * 6144)
+    assert pb.llm_flops(llm, 1, 0) == per_token
+    assert abs(per_token / 1e6 - 70.8) < 0.05
+    # attention: (q k^T and p v) 2 * 2 * Hq * Dh per (query, key) pair
+    assert pb.llm_flops(llm, 0, 10) == 10 * 4 * 12 * 128
+
+
+def test_tokens_padded_fraction_and_wide_batch():
+    cfg = load_config("tiny")
+    w = pb.wide_batch(cfg, 8)
+    n = w["x_key_valid"][0].sum(-1)
+    m = w["lane_key_valid"][0].sum(-1)
+    assert n.min() == 10 and n.max() == 80 and m.min() == 40 and m.max() == 200
+    G, B, N = w["x_key_valid"].shape
+    M = w["lane_key_valid"].shape[-1]
+    assert (N, M) == (80, 208)                      # buckets of 8 and 16
+    real = G * (n.sum() + m.sum())
+    assert pb.tokens_padded_fraction(w) == pytest.approx(1 - real / (G * B * (N + M)))
+
+
+def test_time_calls_counts_calls():
+    calls = []
+    t = pb.time_calls(lambda: calls.append(1), repeat=5, warmup=2)
+    assert len(calls) == 7 and len(t["times_s"]) == 5 and t["median_s"] >= 0
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason=f"real AV2 samples not found at {SHARED}")
+def test_anchor_batch_matches_anchors_md():
+    b = pb.anchor_batch(load_config("tiny"), 8)
+    # ANCHORS.md "Inputs": agents 25/23/27, 13/12/13, 18/17/20; lanes 63, 53, 71.
+    agents = np.array([[25, 13, 18], [23, 12, 17], [27, 13, 20]])
+    lanes = np.array([63, 53, 71])
+    order = list(pb.ANCHOR_ORDER)
+    np.testing.assert_array_equal(b["x_key_valid"].sum(-1), agents[:, order])
+    np.testing.assert_array_equal(b["lane_key_valid"].sum(-1)[0], lanes[order])
+    assert b["x_key_valid"].shape == (3, 8, 32) and b["lane_key_valid"].shape == (3, 8, 80)
+
+
+# ------------------------------------------------------------------ packed vs padded, torch
+def _torch_stack(cfg):
+    from pmtorch.llm import LLMStack
+
+    stack = LLMStack(cfg.llm)
+    stack.load_tensors(random_llm_weights(cfg.llm, 0))
+    return stack
+
+
+def _valid(cfg):
+    w = pb.wide_batch(cfg, 4)                        # widely different sizes: much padding
+    return np.concatenate([w["x_key_valid"][1], w["lane_key_valid"][1]], 1)
+
+
+def test_torch_packed_equals_padded():
+    import torch
+
+    from pmtorch.device import llm_autocast
+    from pmtorch.packing import fast_llm
+
+    cfg = _tiny()
+    stack = _torch_stack(cfg)
+    kv = torch.from_numpy(_valid(cfg))
+    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=torch.Generator().manual_seed(0),
+                    requires_grad=True)
+    ref = stack(x, kv_valid=kv)
+    packed = fast_llm(stack, x, kv, pack_tokens=True)
+    assert (ref - packed)[kv].abs().max().item() < 1e-5
+    assert packed[~kv].abs().max().item() == 0.0
+    # gradient w.r.t. the block input (llm_in is trained through it), real tokens only
+    r = torch.randn(ref.shape, generator=torch.Generator().manual_seed(1)) * kv[..., None]
+    g_ref, = torch.autograd.grad((ref * r).sum(), x)
+    g_pack, = torch.autograd.grad((packed * r).sum(), x)
+    assert (g_ref - g_pack)[kv].abs().max().item() < 1e-5
+    # bfloat16 (weights cast once) against float32
+    low = dataclasses.replace(cfg.llm, compute_dtype="bfloat16")
+    stack.cfg = low
+    with torch.no_grad():
+        y16 = fast_llm(stack, x, kv, pack_tokens=True)
+        with llm_autocast("cpu", "bfloat16"):
+            auto = stack(x, kv_valid=kv).float()
+    d = (y16 - ref.detach())[kv]
+    assert d.abs().max().item() < BF16_MAX_ABS
+    assert d.norm().item() / ref.detach()[kv].norm().item() < BF16_REL
+    assert 0 < d.abs().max().item()                                   # really ran in bf16
+    assert (y16 - auto)[kv].abs().max().item() < BF16_MAX_ABS          # as autocast does
+
+
+# ------------------------------------------------------------------ packed vs padded, jax
+def test_jax_packed_equals_padded():
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from pmjax.llm import LLMStack, load_llm_tensors
+    from pmjax.packing import fast_llm, pack_sizes, store_frozen
+
+    cfg = _tiny()
+    stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
+    load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
+    kv = jnp.asarray(_valid(cfg))
+    x = jax.random.normal(jax.random.key(0), kv.shape + (cfg.llm.hidden_size,))
+    r = jax.random.normal(jax.random.key(1), x.shape) * kv[..., None]
+    graphdef, state = nnx.split(stack)
+
+    def run(kind, x):
+        s = nnx.merge(graphdef, state)
+        return s(x, kv_valid=kv) if kind == "ref" else fast_llm(s, x, kv, pack_tokens=True)
+
+    def value_and_grad(kind):           # output and d(sum(out * r))/dx in one compiled call
+        y, vjp = jax.vjp(lambda x: run(kind, x), x)
+        return y, vjp(r)[0]
+
+    (ref, g_ref), (packed, g_pack) = [jax.jit(value_and_grad, static_argnums=0)(k)
+                                      for k in ("ref", "pack")]
+    real = np.asarray(kv)
+    assert np.abs(np.asarray(ref - packed))[real].max() < 1e-5
+    assert np.abs(np.asarray(packed))[~real].max() == 0.0
+    assert np.abs(np.asarray(g_ref - g_pack))[real].max() < 1e-5
+    sizes = pack_sizes(int(np.prod(kv.shape)))
+    assert sizes[-1] == int(np.prod(kv.shape)) and list(sizes) == sorted(set(sizes))
+    # bfloat16 with the frozen matrices stored in bfloat16 once (padded grid: one compile)
+    stack.compute_dtype = "bfloat16"
+    assert store_frozen(stack, jnp.bfloat16) > 0
+    g16, s16 = nnx.split(stack)
+    y16 = jax.jit(lambda s, x: fast_llm(nnx.merge(g16, s), x, kv, pack_tokens=False))(s16, x)
+    d = np.asarray(y16 - ref)[real]
+    assert 0 < np.abs(d).max() < BF16_MAX_ABS
+    assert np.linalg.norm(d) / np.linalg.norm(np.asarray(ref)[real]) < BF16_REL
+
+
+# ------------------------------------------------------------------ run_bench, both twins
+def test_torch_run_bench_tiny():
+    from pmtorch.bench import run_bench
+
+    r = run_bench(_tiny(pack_tokens=True), batch=2, steps=1, synthetic=2, quick=True)
+    _check_report(r, compiled=False)
+    assert r["pack_tokens"] and "fast_packed" in r["llm_block"]
+
+
+@pytest.mark.skipif(importlib.util.find_spec("pmjax.train") is None,
+                    reason="pmjax.train (the jax helper's train step) is not there yet")
+def test_jax_run_bench_tiny():
+    from pmjax.bench import run_bench
+
+    r = run_bench(_tiny(), batch=2, steps=1, synthetic=2, quick=True)
+    _check_report(r, compiled=True)
