@@ -1,5 +1,6 @@
 """pmtorch loss, optimiser groups, schedule, frozen block, DDP gradients, training progress."""
 
+import json
 import math
 import os
 import socket
@@ -163,3 +164,36 @@ def test_ddp_two_processes_equal_single_process(tmp_path):
         np.testing.assert_allclose(state[k], ref_state[k].numpy(), atol=1e-6, rtol=1e-6)
     worst_p = max(float(np.abs(state[k] - ref_state[k].numpy()).max()) for k in state)
     assert worst_p < 1e-6, worst_p
+
+
+def test_tiny_learns_eight_synthetic_scenes(tmp_path):
+    """tiny preset, 8 synthetic AV2 scenes through ingest/preprocess/dataset: minADE6 on the
+    same scenes falls by at least half in 24 steps."""
+    from pmcore.batching import BatchLoader
+    from pmcore.dataset import SceneDataset
+    from pmcore.preprocess import preprocess
+    from pmcore.synthetic import write_synthetic
+    from pmtorch.train import evaluate, fit
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # 2 threads on 2 shared cores oversubscribe badly
+    try:
+        cfg = load_config("tiny", NO_DROPOUT + ["train.epochs=12", "train.lr=1e-2",
+                                                "train.min_lr=1e-3", "train.eval_every_epochs=0"])
+        write_synthetic(tmp_path / "raw", 8, seed=0)
+        preprocess(tmp_path / "raw", tmp_path / "pre", cfg=cfg.data, progress=False)
+        ds = SceneDataset(tmp_path / "pre", cfg.data)
+        assert len(ds) == 8
+        model = quiet_build(cfg)
+        val = BatchLoader(ds, cfg, batch_size=8)
+        before = evaluate(model, val.epoch(0), cfg)["minADE6"]
+        res = fit(model, cfg, BatchLoader(ds, cfg, shuffle=True, seed=0), val, tmp_path / "run",
+                  progress=False, echo=lambda *a: None)
+        after = res["history"][-1]["minADE6"]
+        assert res["step"] == 24
+        assert after < 0.5 * before, (before, after)
+        assert (tmp_path / "run" / "learning_curve.png").stat().st_size > 1000
+        rows = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+        assert rows[0]["step"] == 1 and "loss" in rows[0] and "minADE6" in rows[-1]
+    finally:
+        torch.set_num_threads(threads)
