@@ -5,8 +5,9 @@ Shape letters: n = B*N agents, T history steps, C channels, D = model.embed_dim.
 
 from __future__ import annotations
 
-import numpy as np
+import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 from pmcore.config import ModelConfig
@@ -23,12 +24,18 @@ def interpolate_linear(x, length: int):
     i1 = min(i0 + 1, L_in - 1), w = src - i0. x (n, L_in, C) -> (n, length, C).
     """
     l_in = x.shape[1]
-    src = (np.arange(length, dtype=np.float64) + 0.5) * (l_in / length) - 0.5
-    src = np.maximum(src, 0.0)
+    # float32 index arithmetic, as torch's CPU kernel does it
+    scale = np.float32(l_in) / np.float32(length)
+    src = (np.arange(length, dtype=np.float32) + np.float32(0.5)) * scale - np.float32(0.5)
+    src = np.maximum(src, np.float32(0.0))
     i0 = np.floor(src).astype(np.int64)
     i1 = np.minimum(i0 + 1, l_in - 1)
-    w = jnp.asarray((src - i0).astype(np.float32))[None, :, None]
-    return x[:, i0] * (1.0 - w) + x[:, i1] * w
+    w = (src - i0.astype(np.float32)).astype(np.float32)
+    # as a constant (length, L_in) matrix: a gather's backward (scatter) compiles slowly on CPU
+    mat = np.zeros((length, l_in), np.float32)
+    np.add.at(mat, (np.arange(length), i0), np.float32(1.0) - w)
+    np.add.at(mat, (np.arange(length), i1), w)
+    return jnp.einsum("ol,nlc->noc", jnp.asarray(mat), x, precision=jax.lax.Precision.HIGHEST)
 
 
 def level_lengths(T: int, levels: int) -> list[int]:

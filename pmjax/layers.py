@@ -11,10 +11,11 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 __all__ = [
-    "Frozen", "split_key", "dropout", "drop_path", "gelu", "linear", "conv1d", "layer_norm",
+    "Frozen", "split_key", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear", "Conv1d", "conv1d", "layer_norm",
     "LayerNorm", "BatchNorm", "Mlp", "Attention", "Block",
 ]
 
@@ -51,10 +52,43 @@ def gelu(x):
     return jax.nn.gelu(x, approximate=False)
 
 
-def _uniform(bound: float):
+def _np_init(sample, traced):
+    """An initializer drawing from NumPy, seeded by the jax key's bits.
+
+    JAX's threefry compiles once per shape on CPU (about a second each), which made building a
+    model take tens of seconds; NumPy draws are immediate. Under tracing (nnx.eval_shape,
+    jit) the key is abstract and `traced(key, shape, dtype)` (plain jax.random) is used.
+    """
     def init(key, shape, dtype=jnp.float32):
-        return jax.random.uniform(key, shape, dtype, -bound, bound)
+        if isinstance(key, jax.core.Tracer):
+            return traced(key, shape, dtype)
+        bits = np.asarray(jax.random.key_data(key)).ravel().astype(np.uint64)
+        return jnp.asarray(sample(np.random.default_rng(bits), tuple(shape)).astype(dtype))
     return init
+
+
+def uniform_init(bound: float):
+    return _np_init(lambda g, s: g.uniform(-bound, bound, s),
+                    lambda k, s, d: jax.random.uniform(k, s, d, -bound, bound))
+
+
+def normal_init(std: float):
+    return _np_init(lambda g, s: g.normal(0.0, std, s),
+                    lambda k, s, d: std * jax.random.normal(k, s, d))
+
+
+def const_init(value: float):
+    return _np_init(lambda g, s: np.full(s, value), lambda k, s, d: jnp.full(s, value, d))
+
+
+def xavier_init():
+    """xavier-uniform for a (fan_in, fan_out) kernel: U(+-sqrt(6 / (fan_in + fan_out)))."""
+    def init(key, shape, dtype=jnp.float32):
+        return uniform_init(math.sqrt(6.0 / (shape[0] + shape[1])))(key, shape, dtype)
+    return init
+
+
+_uniform = uniform_init
 
 
 def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
@@ -65,9 +99,9 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
     (3*d_out, d_in) qkv matrix, zero bias), "torch" (torch default: kernel and bias
     U(+-1/sqrt(d_in))), "torch_zero_bias" (torch-default kernel, zero bias), "zeros".
     """
-    zeros = nnx.initializers.zeros_init()
+    zeros = const_init(0.0)
     if init == "xavier":
-        k, b = nnx.initializers.xavier_uniform(), zeros
+        k, b = xavier_init(), zeros
     elif init == "xavier_fused3":
         k, b = _uniform(math.sqrt(6.0 / (d_in + 3 * d_out))), zeros
     elif init == "torch":
@@ -81,13 +115,34 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
     return nnx.Linear(d_in, d_out, use_bias=bias, kernel_init=k, bias_init=b, rngs=rngs)
 
 
+class Conv1d(nnx.Module):
+    """1-D convolution on (B, L, C) with nnx.Conv's leaves: kernel (K, I, O), bias (O,).
+
+    Computed as K shifted matmuls (zero padding, stride): the same sums as lax.conv, but its
+    gradient compiles far faster on XLA:CPU. torch Conv1d default init U(+-1/sqrt(I * K)).
+    """
+
+    def __init__(self, c_in: int, c_out: int, kernel: int = 3, *, stride: int = 1,
+                 padding: int = 1, bias: bool = True, rngs: nnx.Rngs):
+        init = uniform_init(1.0 / math.sqrt(c_in * kernel))
+        self.kernel = nnx.Param(init(rngs.params(), (kernel, c_in, c_out)))
+        self.bias = nnx.Param(init(rngs.params(), (c_out,))) if bias else None
+        self.stride, self.padding, self.kernel_size = stride, padding, kernel
+
+    def __call__(self, x):
+        L = x.shape[1]
+        K, s, p = self.kernel_size, self.stride, self.padding
+        out_len = (L + 2 * p - K) // s + 1
+        xp = jnp.pad(x, ((0, 0), (p, p), (0, 0)))
+        w = self.kernel[...]
+        y = sum(jnp.einsum("nlc,co->nlo", xp[:, k:k + s * (out_len - 1) + 1:s], w[k],
+                           precision=jax.lax.Precision.HIGHEST) for k in range(K))
+        return y + self.bias[...] if self.bias is not None else y
+
+
 def conv1d(c_in: int, c_out: int, kernel: int = 3, *, stride: int = 1, padding: int = 1,
-           bias: bool = True, rngs: nnx.Rngs) -> nnx.Conv:
-    """nnx.Conv on (B, L, C) with torch Conv1d default init U(+-1/sqrt(c_in * kernel))."""
-    init = _uniform(1.0 / math.sqrt(c_in * kernel))
-    return nnx.Conv(c_in, c_out, kernel_size=(kernel,), strides=(stride,),
-                    padding=((padding, padding),), use_bias=bias, kernel_init=init,
-                    bias_init=init, rngs=rngs)
+           bias: bool = True, rngs: nnx.Rngs) -> Conv1d:
+    return Conv1d(c_in, c_out, kernel, stride=stride, padding=padding, bias=bias, rngs=rngs)
 
 
 def layer_norm(x, eps: float):
@@ -99,7 +154,8 @@ def layer_norm(x, eps: float):
 
 def LayerNorm(dim: int, eps: float, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
     """nnx.LayerNorm with torch numerics (leaves `scale`, `bias`)."""
-    return nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, rngs=rngs)
+    return nnx.LayerNorm(dim, epsilon=eps, use_fast_variance=False, scale_init=const_init(1.0),
+                         bias_init=const_init(0.0), rngs=rngs)
 
 
 class BatchNorm(nnx.Module):
@@ -111,10 +167,11 @@ class BatchNorm(nnx.Module):
     """
 
     def __init__(self, dim: int, momentum: float, eps: float):
-        self.scale = nnx.Param(jnp.ones((dim,), jnp.float32))
-        self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
-        self.mean = nnx.BatchStat(jnp.zeros((dim,), jnp.float32))
-        self.var = nnx.BatchStat(jnp.ones((dim,), jnp.float32))
+        one, zero = np.ones((dim,), np.float32), np.zeros((dim,), np.float32)
+        self.scale = nnx.Param(jnp.asarray(one))
+        self.bias = nnx.Param(jnp.asarray(zero))
+        self.mean = nnx.BatchStat(jnp.asarray(zero))
+        self.var = nnx.BatchStat(jnp.asarray(one))
         self.momentum = momentum
         self.eps = eps
 

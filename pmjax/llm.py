@@ -22,7 +22,7 @@ class RMSNorm(nnx.Module):
     """y = scale * x * rsqrt(mean(x^2) + eps), statistics in float32. Leaf `scale` (Frozen)."""
 
     def __init__(self, dim: int, eps: float):
-        self.scale = Frozen(jnp.ones((dim,), jnp.float32))
+        self.scale = Frozen(jnp.asarray(np.ones((dim,), np.float32)))
         self.eps = eps
 
     def __call__(self, x):

@@ -16,7 +16,7 @@ from pmcore.llm_weights import resolve_llm_weights
 from pmjax.agent_encoder import AgentEncoder
 from pmjax.decoder import DensePredictor, MultimodalDecoder, PredictionHead
 from pmjax.lane_encoder import LaneEncoder
-from pmjax.layers import Block, LayerNorm, Mlp, linear, split_key
+from pmjax.layers import Block, LayerNorm, Mlp, linear, normal_init, split_key
 from pmjax.llm import LLMStack, load_llm_tensors
 from pmjax.stream import InteractionModule, wrap_angle
 
@@ -41,7 +41,7 @@ class PanguMotion(nnx.Module):
         self.hist_embed = AgentEncoder(m, rngs=rngs)
         self.lane_embed = LaneEncoder(m, rngs=rngs)
         self.pos_embed = Mlp(4, D, D, rngs=rngs)
-        normal = nnx.initializers.normal(0.02)
+        normal = normal_init(0.02)
         self.actor_type_embed = nnx.Param(normal(rngs.params(), (m.num_actor_types, D)))
         self.lane_type_embed = nnx.Param(normal(rngs.params(), (1, 1, D)))
         self.scene_interact = InteractionModule(m, rngs=rngs) if m.scene_stream else None
@@ -86,7 +86,8 @@ class PanguMotion(nnx.Module):
         lanes = self.lane_embed(lane_in.reshape(B * M, P, -1), train=train).reshape(B, M, D)
         if taps is not None:
             taps["hist_embed"], taps["lane_embed"] = a, lanes
-        a = a + self.actor_type_embed[...][f["x_type"]]
+        onehot = jax.nn.one_hot(f["x_type"], self.actor_type_embed.shape[0], dtype=a.dtype)
+        a = a + onehot @ self.actor_type_embed[...]                                    # (B, N, D)
         lanes = lanes + self.lane_type_embed[...]
         ang_a, ang_l = f["x_angles"][..., -1], f["lane_angles"]
         pos = jnp.concatenate([
@@ -189,7 +190,8 @@ class PanguMotion(nnx.Module):
         idx = ((f["timestamp"] - memory["timestamp"]) / jnp.float32(self.step_seconds))
         idx = jnp.clip(idx.astype(jnp.int32) - 1, 0, F - 1)                            # (B,)
         glo = memory["glo_y_hat"]                                                        # (B, K, F, 2)
-        now = jnp.take_along_axis(glo, jnp.broadcast_to(idx[:, None, None, None], (B, K, 1, 2)), 2)
+        pick = jax.nn.one_hot(idx, F, dtype=glo.dtype)                                # (B, F)
+        now = jnp.einsum("bkfc,bf->bkc", glo, pick)[:, :, None]                         # (B, K, 1, 2)
         mem_traj = jnp.einsum("bkfi,bij->bkfj", glo - now, rot)                        # (B, K, F, 2)
         cur_add = self.traj_embed(jax.lax.stop_gradient(y_hat).reshape(B, K, F * 2))
         mem_add = self.traj_embed(mem_traj.reshape(B, K, F * 2))

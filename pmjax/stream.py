@@ -10,7 +10,8 @@ import jax.numpy as jnp
 from flax import nnx
 
 from pmcore.config import ModelConfig
-from pmjax.layers import Attention, LayerNorm, Mlp, drop_path, layer_norm, linear, split_key
+from pmjax.layers import (Attention, LayerNorm, Mlp, const_init, drop_path, layer_norm, linear,
+                          split_key)
 
 __all__ = ["pose_encoding", "MLN", "InterBlock", "InteractionModule", "wrap_angle"]
 
@@ -37,10 +38,10 @@ class MLN(nnx.Module):
 
     def __init__(self, d_pose: int, dim: int, eps: float, *, rngs: nnx.Rngs):
         self.reduce = linear(d_pose, dim, init="torch", rngs=rngs)
-        self.gamma = nnx.Linear(dim, dim, kernel_init=nnx.initializers.zeros_init(),
-                                bias_init=nnx.initializers.ones_init(), rngs=rngs)
-        self.beta = nnx.Linear(dim, dim, kernel_init=nnx.initializers.zeros_init(),
-                               bias_init=nnx.initializers.zeros_init(), rngs=rngs)
+        self.gamma = nnx.Linear(dim, dim, kernel_init=const_init(0.0),
+                                bias_init=const_init(1.0), rngs=rngs)
+        self.beta = nnx.Linear(dim, dim, kernel_init=const_init(0.0),
+                               bias_init=const_init(0.0), rngs=rngs)
         self.eps = eps
 
     def __call__(self, x, pose_enc):

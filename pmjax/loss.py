@@ -1,0 +1,68 @@
+"""Losses (UPSTREAM_SPEC D.1, D.2), pure functions of (outputs, frame).
+
+Shape letters: B batch, N agents, K modes, F future steps.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from pmcore.contract import frame as frame_of
+
+__all__ = ["smooth_l1", "best_mode", "frame_loss", "clip_loss"]
+
+
+def smooth_l1(pred, target, beta: float = 1.0):
+    """Elementwise SmoothL1 (torch, beta 1): 0.5 d^2 / beta if |d| < beta else |d| - beta / 2."""
+    d = jnp.abs(pred - target)
+    return jnp.where(d < beta, 0.5 * d * d / beta, d - 0.5 * beta)
+
+
+def best_mode(y_hat, y):
+    """argmin_k sum_t ||y_hat_k,t - y_t||_2 (ADE-based). y_hat (B, K, F, 2), y (B, F, 2) -> (B,)."""
+    return jnp.argmin(jnp.linalg.norm(y_hat - y[:, None], axis=-1).sum(-1), axis=-1)
+
+
+def frame_loss(outputs: dict, frame: dict, cfg=None):
+    """reg + cls + others for one sub-scene (all weights 1). Returns (loss, parts).
+
+    reg: SmoothL1 of the focal agent's best mode, mean over B*F*2; cls: cross-entropy of pi
+    against the best mode; others: SmoothL1 over the valid target steps of agents 1..N-1 (mean
+    over the selected elements; 0 when none is valid).
+    """
+    y = frame["target"][:, 0]                                               # (B, F, 2)
+    y_hat, pi = outputs["y_hat"], outputs["pi"]
+    best = best_mode(y_hat, y)
+    pick = jax.nn.one_hot(best, y_hat.shape[1], dtype=y_hat.dtype)               # (B, K)
+    y_best = jnp.einsum("bkfc,bk->bfc", y_hat, pick)                               # (B, F, 2)
+    reg = smooth_l1(y_best, y).mean()
+    cls = optax.softmax_cross_entropy_with_integer_labels(pi, best).mean()
+    mask = frame["target_valid"][:, 1:]                                     # (B, N-1, F)
+    err = smooth_l1(outputs["y_hat_others"], frame["target"][:, 1:])       # (B, N-1, F, 2)
+    count = 2.0 * mask.sum()
+    others = jnp.where(mask[..., None], err, 0.0).sum() / jnp.maximum(count, 1.0)
+    loss = reg + cls + others
+    return loss, {"reg_loss": reg, "cls_loss": cls, "others_reg_loss": others}
+
+
+def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None):
+    """Sum of frame losses over the G sub-scenes, memory carried (not detached, D.2).
+
+    batch: (G, B, ...) arrays. Returns (loss, aux) with aux = {"parts": per-part sums,
+    "frames": [frame loss], "outputs": last frame's outputs, "memory": last memory}.
+    """
+    G = batch["x_valid"].shape[0]
+    keys = [None] * G if key is None else list(jax.random.split(key, G))
+    memory, total, frames = None, 0.0, []
+    parts = {"reg_loss": 0.0, "cls_loss": 0.0, "others_reg_loss": 0.0}
+    outputs = None
+    for g in range(G):
+        f = frame_of(batch, g)
+        outputs, memory = model(f, memory, train=train, key=keys[g])
+        loss, p = frame_loss(outputs, f, cfg)
+        total = total + loss
+        frames.append(loss)
+        parts = {k: parts[k] + p[k] for k in parts}
+    return total, {"parts": parts, "frames": frames, "outputs": outputs, "memory": memory}

@@ -1,0 +1,153 @@
+"""Jitted train / eval steps, data parallelism and the epoch loop.
+
+The state is the nnx.State of (model, optimizer): params, BatchNorm stats, the Frozen LLM
+arrays, the optax state and the step count. `train_step(state, batch, rng)` is a pure jitted
+function (state donated); the dropout key of a step is `fold_in(rng, step)`.
+
+Data parallelism: `make_mesh()` spans all devices on axis "data"; `shard_batch` puts axis 1
+(B) of every (G, B, ...) array on that axis and the state is replicated. The step is written on
+the global batch, so BatchNorm statistics and the loss mean are global (SyncBatchNorm
+semantics) and sharded results equal single-device ones.
+
+Multi-host: start one process per host with the same command and
+    JAX_COORDINATOR_ADDRESS=host0:1234 JAX_NUM_PROCESSES=P JAX_PROCESS_ID=i pmjax train ...
+`init_distributed()` then calls `jax.distributed.initialize()`; each process loads its shard
+of the data (BatchLoader rank = process index, world = P) and `shard_batch` assembles the
+global batch with `jax.make_array_from_process_local_data`. Only process 0 writes logs.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from pmcore.config import Config
+from pmcore.contract import model_arrays
+from pmjax.loss import clip_loss
+from pmjax.optim import make_optimizer
+
+__all__ = ["Trainer", "make_mesh", "shard_batch", "replicate", "init_distributed",
+           "device_metrics"]
+
+
+def init_distributed() -> bool:
+    """jax.distributed.initialize() when JAX_COORDINATOR_ADDRESS is set; True if multi-host."""
+    if os.environ.get("JAX_COORDINATOR_ADDRESS") and jax.process_count() == 1:
+        jax.distributed.initialize()
+    return jax.process_count() > 1
+
+
+def make_mesh(devices=None) -> Mesh:
+    devices = np.asarray(jax.devices() if devices is None else devices)
+    return Mesh(devices.reshape(-1), ("data",))
+
+
+def shard_batch(batch: dict, mesh: Mesh | None) -> dict:
+    """Numeric (G, B, ...) arrays on the mesh, B split over "data" (global B per process count)."""
+    arrays = model_arrays(batch)
+    if mesh is None:
+        return {k: jnp.asarray(v) for k, v in arrays.items()}
+    n = mesh.devices.size
+    out = {}
+    for k, v in arrays.items():
+        spec = NamedSharding(mesh, P(None, "data"))
+        if jax.process_count() > 1:
+            out[k] = jax.make_array_from_process_local_data(spec, np.asarray(v))
+        else:
+            if v.shape[1] % n:
+                raise ValueError(f"batch size {v.shape[1]} ({k}) is not a multiple of the "
+                                 f"{n} devices")
+            out[k] = jax.device_put(v, spec)
+    return out
+
+
+def replicate(tree, mesh: Mesh | None):
+    if mesh is None:
+        return tree
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+def device_metrics(outputs: dict, frame: dict) -> dict:
+    """minADE6 / minFDE6 of the focal agent (all K modes), mean over B, on device."""
+    y = frame["target"][:, 0]
+    d = jnp.linalg.norm(outputs["y_hat"] - y[:, None], axis=-1)            # (B, K, F)
+    return {"minADE6": d.mean(-1).min(-1).mean(), "minFDE6": d[..., -1].min(-1).mean()}
+
+
+def _train_step(graphdef, cfg: Config, state, batch, rng):
+    model, opt = nnx.merge(graphdef, state)
+    key = jax.random.fold_in(rng, opt.step[...])
+
+    def loss_fn(m):
+        return clip_loss(m, batch, cfg, train=True, key=key)
+
+    (loss, aux), grads = nnx.value_and_grad(
+        loss_fn, argnums=nnx.DiffState(0, nnx.Param), has_aux=True)(model)
+    grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
+    opt.update(model, grads)
+    last = {k: v[-1] for k, v in batch.items()}
+    metrics = {"loss": loss, "grad_norm": grad_norm, **aux["parts"],
+               **device_metrics(aux["outputs"], last)}
+    return nnx.state((model, opt)), metrics
+
+
+def _eval_step(graphdef, cfg: Config, state, batch):
+    """Runs the clip in eval mode; returns the last frame's y_hat, pi (and loss with targets)."""
+    model, _ = nnx.merge(graphdef, state)
+    if "target" in batch:
+        loss, aux = clip_loss(model, batch, cfg, train=False)
+        out = aux["outputs"]
+    else:
+        loss, mem, out = jnp.zeros(()), None, None
+        for g in range(batch["x_valid"].shape[0]):
+            out, mem = model({k: v[g] for k, v in batch.items()}, mem)
+    return {"y_hat": out["y_hat"], "pi": out["pi"], "loss": loss}
+
+
+@functools.lru_cache(maxsize=16)
+def compiled_steps(graphdef, cfg: Config, mesh: Mesh | None):
+    """(train_step, eval_step) jitted for a graph and config; cached so that every Trainer of
+    the same model reuses one compilation."""
+    rep = NamedSharding(mesh, P()) if mesh is not None else None
+    kw = {"out_shardings": (rep, rep)} if rep is not None else {}
+    train = jax.jit(functools.partial(_train_step, graphdef, cfg), donate_argnums=0, **kw)
+    ev = jax.jit(functools.partial(_eval_step, graphdef, cfg),
+                 **({"out_shardings": rep} if rep is not None else {}))
+    return train, ev
+
+
+class Trainer:
+    """Holds the graph definition, the state and the jitted steps of one run.
+
+    `train_step(state, batch, rng) -> (state, metrics)` and `eval_step(state, batch)` are pure
+    jitted functions; `step` / `predict` are conveniences that shard the NumPy batch.
+    """
+
+    def __init__(self, model, cfg: Config, steps_per_epoch: int, mesh: Mesh | None = None):
+        self.cfg, self.mesh = cfg, mesh
+        opt = make_optimizer(model, cfg, steps_per_epoch)
+        self.graphdef, state = nnx.split((model, opt))
+        self.state = replicate(state, mesh)
+        self.train_step, self.eval_step = compiled_steps(self.graphdef, cfg, mesh)
+
+    # conveniences ---------------------------------------------------------------------
+    def step(self, batch: dict, rng) -> dict:
+        self.state, metrics = self.train_step(self.state, shard_batch(batch, self.mesh), rng)
+        return metrics
+
+    def predict(self, batch: dict) -> dict:
+        return self.eval_step(self.state, shard_batch(batch, self.mesh))
+
+    @property
+    def model(self):
+        return nnx.merge(self.graphdef, self.state)[0]
+
+    @property
+    def step_count(self) -> int:
+        return int(nnx.merge(self.graphdef, self.state)[1].step[...])
