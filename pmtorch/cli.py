@@ -1,0 +1,241 @@
+"""`pmtorch`: train, evaluate, predict and inspect the PyTorch twin.
+
+    pmtorch train   --config NAME [--set k=v ...] (--data DIR | --synthetic N) --out DIR
+                    [--device auto|npu|cuda|cpu] [--resume CKPT] [--json [FILE]] [--quiet]
+    pmtorch eval    [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
+                    [--split val] [--json [FILE]]
+    pmtorch predict [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
+                    [--split test] [--json [FILE]]      -> DIR/submission.parquet (AV2 format)
+    pmtorch info    --config NAME [--set k=v ...] [--json [FILE]]
+
+Data parallel training: `torchrun --nproc-per-node N -m pmtorch train ...` (hccl on NPU, nccl on
+CUDA, gloo on CPU). Exit status 2 for a usage or data error, with the reason on stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import pmtorch  # noqa: F401  (sets TORCH_DEVICE_BACKEND_AUTOLOAD before torch is imported)
+
+__all__ = ["main", "build_parser"]
+
+
+def _emit(args, obj: dict) -> None:
+    if args.json is None:
+        return
+    text = json.dumps(obj, indent=1, sort_keys=True, default=str)
+    if args.json == "-":
+        print(text)
+    else:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text + "\n")
+
+
+def _config(args, side: dict | None = None):
+    from pmcore.config import apply_overrides, config_from_dict, config_to_dict, load_config
+
+    if args.config is not None or side is None:
+        return load_config(args.config or "pangumotion", args.set)
+    return config_from_dict(apply_overrides(side["config"], args.set), where="checkpoint config")
+
+
+def _model_from(args, info):
+    """(model, cfg) from --checkpoint (its config unless --config is given) or --config."""
+    from pmtorch.checkpoint import restore_checkpoint
+    from pmtorch.model import build_model
+
+    side = None
+    if args.checkpoint:
+        p = Path(args.checkpoint)
+        jp = Path(str(p)[: -len(".safetensors")] + ".json") if str(p).endswith(".safetensors") \
+            else (p if str(p).endswith(".json") else Path(str(p) + ".json"))
+        if not jp.is_file():
+            raise FileNotFoundError(f"--checkpoint {p}: no sidecar {jp}")
+        side = json.loads(jp.read_text())
+    cfg = _config(args, side)
+    model = build_model(cfg, seed=cfg.train.seed)
+    if args.checkpoint:
+        restore_checkpoint(args.checkpoint, model, restore_rng=False)
+    else:
+        warnings.warn("no --checkpoint: the model is untrained (random initialisation)",
+                      stacklevel=2)
+    return model.to(info.device), cfg
+
+
+def _loader(ds, cfg, info, train: bool):
+    from pmcore.batching import BatchLoader
+
+    bs = cfg.data.batch_size if train else cfg.eval.batch_size
+    return BatchLoader(ds, cfg, batch_size=bs, seed=cfg.train.seed, shuffle=train,
+                       rank=info.rank, world=info.world)
+
+
+def _plots(model, cfg, loader, out: Path, limit: int) -> list[str]:
+
+    from pmcore.metrics import softmax
+    from pmcore.viz import batch_item, plot_scene
+    from pmtorch.train import run_clip
+
+    paths: list[str] = []
+    if limit <= 0:
+        return paths
+    for batch in loader.epoch(0):
+        o = run_clip(model, batch)
+        for b in range(o["y_hat"].shape[0]):
+            sid = str(batch["scenario_id"][b])
+            p = plot_scene(batch_item(batch, b), o["y_hat"][b], softmax(o["pi"][b:b + 1])[0],
+                           path=out / "plots" / f"scene_{sid}.png")
+            paths.append(str(p))
+            if len(paths) >= limit:
+                return paths
+    return paths
+
+def _train(args) -> int:
+    import torch
+
+    from pmtorch.data import prepare_data, split_dataset
+    from pmtorch.info import param_counts
+    from pmtorch.model import build_model
+    from pmtorch.train import fit, init_distributed
+
+    info = init_distributed(args.device)
+    cfg = _config(args)
+    out = Path(args.out)
+    say = print if info.main and not args.quiet else (lambda *a, **k: None)
+    say(info.message)
+    root = prepare_data(cfg, out, args.data, args.synthetic, info.main, not args.quiet)
+    train_ds = split_dataset(root, cfg, "train")
+    val_ds = split_dataset(root, cfg, "val", fallback="train")
+    say(f"{len(train_ds)} train / {len(val_ds)} val scenes from {root}")
+    torch.manual_seed(cfg.train.seed + info.rank)
+    model = build_model(cfg, seed=cfg.train.seed)
+    counts = param_counts(model)
+    say(f"parameters: {counts['trainable']:,} trainable, {counts['frozen']:,} frozen")
+    res = fit(model, cfg, _loader(train_ds, cfg, info, True), _loader(val_ds, cfg, info, False),
+              out, info, resume=args.resume, progress=not args.quiet, echo=say)
+    plots = _plots(model, cfg, _loader(val_ds, cfg, info, False), out,
+                   cfg.eval.plot_scenes) if info.main else []
+    final = res["history"][-1] if res["history"] else {}
+    if info.main:
+        _emit(args, {"command": "train", "device": info.message, "world": info.world,
+                     "steps": res["step"], "best_checkpoint": res["best"],
+                     "last_checkpoint": str(out / "checkpoints" / "last"),
+                     "metrics": final, "history": res["history"], "params": counts,
+                     "plots": plots, "log": str(out / "log.jsonl")})
+    return 0
+
+def _eval(args) -> int:
+    from pmtorch.data import prepare_data, split_dataset
+    from pmtorch.train import DistInfo, evaluate, init_distributed
+
+    info = init_distributed(args.device)
+    if info.world > 1 and not info.main:
+        return 0
+    info = DistInfo(device=info.device, message=info.message)
+    model, cfg = _model_from(args, info)
+    out = Path(args.out)
+    root = prepare_data(cfg, out, args.data, args.synthetic, True, not args.quiet)
+    ds = split_dataset(root, cfg, args.split)
+    metrics = evaluate(model, _loader(ds, cfg, info, False).epoch(0), cfg, info)
+    if not args.quiet:
+        print(info.message)
+        print(" ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
+    plots = _plots(model, cfg, _loader(ds, cfg, info, False), out, cfg.eval.plot_scenes)
+    _emit(args, {"command": "eval", "split": args.split, "scenes": len(ds), "metrics": metrics,
+                 "plots": plots, "device": info.message})
+    return 0
+
+def _predict(args) -> int:
+    from pmtorch.data import prepare_data, split_dataset
+    from pmtorch.submission import add_predictions, write_submission
+    from pmtorch.train import DistInfo, init_distributed, run_clip
+
+    info = init_distributed(args.device)
+    if info.world > 1 and not info.main:
+        return 0
+    info = DistInfo(device=info.device, message=info.message)
+    model, cfg = _model_from(args, info)
+    out = Path(args.out)
+    root = prepare_data(cfg, out, args.data, args.synthetic, True, not args.quiet)
+    ds = split_dataset(root, cfg, args.split)
+    predictions: dict = {}
+    for batch in _loader(ds, cfg, info, False).epoch(0):
+        add_predictions(predictions, batch, run_clip(model, batch))
+    path = write_submission(predictions, out / "submission.parquet")
+    if not args.quiet:
+        print(f"wrote {len(predictions)} scenario predictions to {path}")
+    _emit(args, {"command": "predict", "split": args.split, "scenes": len(predictions),
+                 "submission": str(path), "device": info.message})
+    return 0
+
+def _info(args) -> int:
+    import torch
+
+    from pmtorch.info import param_counts
+    from pmtorch.model import PanguMotion
+
+    cfg = _config(args)
+    with torch.device("meta"):  # counts only: no memory, no LLM weights needed
+        model = PanguMotion(cfg)
+    counts = param_counts(model)
+    if args.json is None:
+        print(f"{cfg.name}: {counts['trainable']:,} trainable, {counts['frozen']:,} frozen")
+        for k, v in counts["modules"].items():
+            print(f"  {k:18s} {v:>12,}")
+    _emit(args, counts)
+    return 0
+
+COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info}
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(s, data: bool = True):
+        s.add_argument("--config", default=None, help="preset name or TOML path")
+        s.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+        s.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                       help="write a JSON report to FILE (stdout without FILE)")
+        if data:
+            g = s.add_mutually_exclusive_group(required=True)
+            g.add_argument("--data", default=None, help="preprocessed (index.json) or raw AV2 dir")
+            g.add_argument("--synthetic", type=int, default=0, metavar="N",
+                           help="train on N synthetic scenes")
+            s.add_argument("--out", required=True, help="output directory")
+            s.add_argument("--device", default="auto", choices=["auto", "npu", "cuda", "cpu"])
+            s.add_argument("--quiet", action="store_true")
+
+    t = sub.add_parser("train", help="train (torchrun for data parallelism)")
+    common(t)
+    t.add_argument("--resume", default=None, metavar="CKPT", help="checkpoint to resume from")
+    for name, split in (("eval", "val"), ("predict", "test")):
+        s = sub.add_parser(name, help=f"{name} on a split (default {split})")
+        common(s)
+        s.add_argument("--checkpoint", default=None, help="pmtorch checkpoint (sidecar .json)")
+        s.add_argument("--split", default=split)
+    common(sub.add_parser("info", help="parameter counts per top-level module"), data=False)
+    return p
+
+def main(argv=None) -> int:
+    from pmcore.config import ConfigError
+    from pmcore.contract import ContractError
+    from pmcore.llm_weights import LLMWeightsError
+    from pmtorch.checkpoint import CheckpointError
+    from pmtorch.data import DataError
+    from pmtorch.device import DeviceError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except (ConfigError, ContractError, LLMWeightsError, CheckpointError, DataError, DeviceError,
+            FileNotFoundError) as e:
+        print(f"pmtorch {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+if __name__ == "__main__":
+    sys.exit(main())
