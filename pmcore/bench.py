@@ -26,7 +26,7 @@ __all__ = [
     "ANCHOR_IDS", "ANCHOR_ORDER", "SHARED_SAMPLES", "BENCH_KEYS", "time_calls", "peak_rss_mb",
     "anchor_samples", "anchor_batch", "wide_samples", "wide_batch", "tokens_padded_fraction",
     "token_counts", "llm_flops", "CycledDataset", "anchor_dataset", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
-    "bench_config",
+    "bench_config", "add_bench_arguments", "bench_cli", "shapes_over_steps",
 ]
 
 SHARED_SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
@@ -266,3 +266,74 @@ def loader_throughput(dataset, cfg, batch: int, max_batches: int = 20,
     dt = time.perf_counter() - t0
     return {"samples_per_s": n / dt if dt > 0 else float("inf"), "batches": i + 1,
             "shapes": sorted(shapes)}
+
+
+def shapes_over_steps(dataset, cfg, batch: int, steps: int = 200, seed: int = 0) -> dict:
+    """Padded (N, M) shapes of the first `steps` shuffled training batches (epochs as needed).
+
+    Returns {"steps", "shapes": distinct shapes seen, "grid": the bucket grid that the data's
+    largest scene allows (ceil(max N / agent_bucket) * ceil(max M / lane_bucket))}. A jitted
+    step compiles once per distinct shape, so "shapes" is what JAX compiles.
+    """
+    from .batching import bucket
+
+    data = getattr(cfg, "data", cfg)
+    loader = BatchLoader(dataset, data, batch_size=batch, shuffle=True, seed=seed,
+                         drop_last=len(dataset) >= batch)
+    sizes = dataset.sizes(exact=True)
+    seen: set = set()
+    done, epoch = 0, 0
+    while done < steps:
+        for idx in loader.indices(epoch)[: steps - done]:
+            n, m = sizes[np.asarray(idx)].max(0)
+            seen.add((bucket(n, data.agent_bucket), bucket(m, data.lane_bucket)))
+            done += 1
+        epoch += 1
+    nmax, mmax = sizes.max(0)
+    grid = (bucket(nmax, data.agent_bucket) // data.agent_bucket) * \
+        (bucket(mmax, data.lane_bucket) // data.lane_bucket)
+    return {"steps": done, "shapes": len(seen), "grid": int(grid),
+            "seen": sorted((int(a), int(b)) for a, b in seen)}
+
+
+def add_bench_arguments(parser) -> None:
+    """The flags of `pmjax bench` and `pmtorch bench` (the same for both twins)."""
+    parser.add_argument("--config", default="pangumotion", help="preset name or TOML path")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    parser.add_argument("--batch", type=int, default=8, help="train batch size B")
+    parser.add_argument("--steps", type=int, default=8, help="timed calls (median) after warm-up")
+    parser.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                        help="write the report to FILE (stdout without FILE)")
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--data", default=None,
+                   help="preprocessed scenes (index.json); default: the anchor batch of the "
+                        "real AV2 samples in ../shared")
+    g.add_argument("--synthetic", type=int, default=0, metavar="N", help="N synthetic scenes")
+
+
+def bench_cli(args, run_bench) -> int:
+    """Runs a twin's run_bench from parsed add_bench_arguments flags; prints a summary, writes
+    --json. Returns the exit status (2 with the reason on stderr for a missing input)."""
+    import json
+    import sys
+
+    from .config import load_config
+
+    cfg = load_config(args.config, args.set)
+    try:
+        report = run_bench(cfg, batch=args.batch, steps=args.steps, data=args.data,
+                           synthetic=args.synthetic)
+    except FileNotFoundError as e:
+        print(f"bench: error: {e} (pass --data DIR or --synthetic N)", file=sys.stderr)
+        return 2
+    for k in BENCH_KEYS:
+        v = report.get(k)
+        print(f"{k:24s} {v:.4g}" if isinstance(v, float) else f"{k:24s} {v}")
+    if args.json is not None:
+        text = json.dumps(report, indent=1, default=str)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.json).write_text(text + "\n")
+    return 0

@@ -176,26 +176,25 @@ def compiled_shapes(jitted) -> int | None:
 
 
 def _train(model, cfg, batch: dict, repeat: int) -> dict:
-    """Times pmjax.train's jitted step on `batch`: {"median_s", "compile_s", "shapes"}."""
-    from . import train as jt
+    """Times pmjax.train.Trainer's jitted step on `batch` (its state is donated, so the trained
+    model comes back as "model"): {"median_s", "compile_s", "shapes", "model"}."""
+    from .train import Trainer, shard_batch
 
-    state = jt.create_train_state(model, cfg)
-    step = jt.make_train_step(cfg)
-    arrays = {k: jnp.asarray(v) for k, v in model_arrays(batch).items()}
+    trainer = Trainer(model, cfg, steps_per_epoch=1)
+    arrays = shard_batch(batch, None)
     key = jax.random.key(0)
     t0 = time.perf_counter()
-    state, metrics = step(state, arrays, key)
+    trainer.state, metrics = trainer.train_step(trainer.state, arrays, key)
     _block(metrics)
     first = time.perf_counter() - t0
-    holder = {"state": state}
 
     def run():
-        holder["state"], m = step(holder["state"], arrays, key)
+        trainer.state, m = trainer.train_step(trainer.state, arrays, key)
         _block(m)
 
     t = pb.time_calls(run, repeat, warmup=1)
     return {"median_s": t["median_s"], "compile_s": max(0.0, first - t["median_s"]),
-            "shapes": compiled_shapes(step)}
+            "shapes": compiled_shapes(trainer.train_step), "model": trainer.model}
 
 
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
@@ -214,6 +213,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         store_frozen(model.llm, jnp.bfloat16)
     repeat = max(1, steps)
     train = _train(model, cfg, batch_np, repeat)
+    model = train["model"]
     one = {k: v[:, :1] for k, v in arrays.items()}
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
     G = arrays["x_key_valid"].shape[0]

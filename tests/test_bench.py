@@ -21,8 +21,14 @@ BF16_MAX_ABS = 0.1
 BF16_REL = 3e-2
 
 
-def _tiny(**llm):
-    cfg = pb.bench_config(load_config("tiny"))
+# XLA compiles the tiny train step for minutes on 2 busy cores; the run_bench tests use one
+# sub-scene and one block per stage (every module is still there).
+SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_depths=[1,1,1]",
+         "model.interaction_blocks=1")
+
+
+def _tiny(overrides=(), **llm):
+    cfg = pb.bench_config(load_config("tiny", list(overrides)))
     return cfg.replace(llm=dataclasses.replace(cfg.llm, **llm)) if llm else cfg
 
 
@@ -174,7 +180,7 @@ def test_jax_packed_equals_padded():
 def test_torch_run_bench_tiny():
     from pmtorch.bench import run_bench
 
-    r = run_bench(_tiny(pack_tokens=True), batch=2, steps=1, synthetic=2, quick=True)
+    r = run_bench(_tiny(SMALL, pack_tokens=True), batch=2, steps=1, synthetic=2, quick=True)
     _check_report(r, compiled=False)
     assert r["pack_tokens"] and "fast_packed" in r["llm_block"]
 
@@ -184,5 +190,5 @@ def test_torch_run_bench_tiny():
 def test_jax_run_bench_tiny():
     from pmjax.bench import run_bench
 
-    r = run_bench(_tiny(), batch=2, steps=1, synthetic=2, quick=True)
+    r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True)
     _check_report(r, compiled=True)
