@@ -20,7 +20,7 @@ from pmjax.layers import Block, LayerNorm, Mlp, linear, normal_init, split_key
 from pmjax.llm import LLMStack, load_llm_tensors
 from pmjax.stream import InteractionModule, wrap_angle
 
-__all__ = ["PanguMotion", "build_model", "MEMORY_KEYS"]
+__all__ = ["PanguMotion", "build_model", "Forecaster", "MEMORY_KEYS"]
 
 MEMORY_KEYS = ("x_encoder", "x_valid", "x_type_mask", "origin", "theta", "timestamp",
                "x_mode", "glo_y_hat")
@@ -217,3 +217,30 @@ def build_model(cfg: Config, llm_tensors: dict | None = None, seed: int = 0) -> 
         load_llm_tensors(model.llm, llm_tensors, cfg.llm)
         model.llm_identity = ident
     return model
+
+
+class Forecaster:
+    """Online use: `step(frame) -> outputs`, keeping the stream memory between calls.
+
+    frame: one sub-scene's arrays (pmcore.contract.frame of a batch, B may be 1). The first
+    call (and the first after `reset()`) runs without memory. Eval mode, jitted (one compile
+    per frame shape, plus one for the memory-less first frame).
+    """
+
+    def __init__(self, model: PanguMotion):
+        self.graphdef, self.state = nnx.split(model)
+        self.memory = None
+        self._first = jax.jit(lambda s, f: nnx.merge(self.graphdef, s)(f, None))
+        self._next = jax.jit(lambda s, f, m: nnx.merge(self.graphdef, s)(f, m))
+
+    def reset(self) -> None:
+        self.memory = None
+
+    def step(self, frame: dict) -> dict:
+        f = {k: jnp.asarray(v) for k, v in frame.items()
+             if not isinstance(v, np.ndarray) or v.dtype.kind != "U"}
+        if self.memory is None:
+            out, self.memory = self._first(self.state, f)
+        else:
+            out, self.memory = self._next(self.state, f, self.memory)
+        return out

@@ -26,9 +26,11 @@ def _is_decayed(path) -> bool:
 
 def decay_mask(params):
     """Pytree of bools with the structure of `params` (an nnx.State of Params): True = decay."""
-    return jax.tree_util.tree_map_with_path(
-        lambda path, _: _is_decayed([getattr(p, "key", getattr(p, "name", p)) for p in path]),
-        params)
+    def names(path):  # state keys only (drops the Variable's trailing `.value` attribute)
+        return [p.key if hasattr(p, "key") else p.idx for p in path
+                if hasattr(p, "key") or hasattr(p, "idx")]
+
+    return jax.tree_util.tree_map_with_path(lambda path, _: _is_decayed(names(path)), params)
 
 
 def decay_group_sizes(model: nnx.Module) -> tuple[int, int]:

@@ -151,3 +151,89 @@ class Trainer:
     @property
     def step_count(self) -> int:
         return int(nnx.merge(self.graphdef, self.state)[1].step[...])
+
+
+# ---------------------------------------------------------------------------- epoch loop
+class JsonlLog:
+    """Appends one JSON object per line (only on process 0)."""
+
+    def __init__(self, path):
+        from pathlib import Path
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def write(self, row: dict) -> None:
+        import json
+        if jax.process_index() != 0:
+            return
+        clean = {k: (float(v) if hasattr(v, "dtype") or isinstance(v, float) else v)
+                 for k, v in row.items()}
+        with self.path.open("a") as f:
+            f.write(json.dumps(clean) + "\n")
+
+
+def evaluate(trainer: Trainer, loader, epoch: int = 0, progress: bool = False) -> dict:
+    """pmcore.metrics.forecast_metrics of the last frame's focal agent, over a loader."""
+    from pmcore.metrics import MetricAccumulator
+    from tqdm import tqdm
+
+    acc = MetricAccumulator()
+    losses = []
+    for batch in tqdm(loader.epoch(epoch), total=len(loader), desc="eval", disable=not progress,
+                      leave=False):
+        out = jax.device_get(trainer.predict(batch))
+        acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], trainer.cfg.eval)
+        losses.append(float(out["loss"]))
+    result = {k: acc.sums[k] / max(acc.counts[k], 1) for k in acc.sums}
+    result["val_loss"] = float(np.mean(losses)) if losses else float("nan")
+    return result
+
+
+def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=None,
+        start_epoch: int = 0, start_batch: int = 0, progress: bool = True) -> dict:
+    """Epochs of train steps with JSONL logging (`<out>/metrics.jsonl`), checkpoints every
+    `train.ckpt_every_steps` and at each epoch end, validation + best-k every
+    `train.eval_every_epochs`. Resumes at (start_epoch, start_batch); returns the last
+    validation metrics."""
+    from pathlib import Path
+    from tqdm import tqdm
+
+    from pmjax.optim import lr_at_epoch
+
+    cfg, t = trainer.cfg, trainer.cfg.train
+    log = JsonlLog(Path(out_dir) / "metrics.jsonl")
+    rng = jax.random.key(t.seed)
+    last_val: dict = {}
+    done = False
+    for epoch in range(start_epoch, t.epochs):
+        lr = float(lr_at_epoch(t, epoch))
+        bar = tqdm(train_loader.epoch(epoch), total=len(train_loader), desc=f"epoch {epoch}",
+                   disable=not progress or jax.process_index() != 0)
+        for i, batch in enumerate(bar):
+            if epoch == start_epoch and i < start_batch:
+                continue
+            metrics = trainer.step(batch, rng)
+            step = trainer.step_count
+            if step % max(t.log_every, 1) == 0 or i == len(train_loader) - 1:
+                row = {k: float(v) for k, v in jax.device_get(metrics).items()}
+                log.write({"step": step, "epoch": epoch, "lr": lr, **row})
+                bar.set_postfix(loss=f"{row['loss']:.3f}", ade=f"{row['minADE6']:.2f}")
+            if checkpointer and t.ckpt_every_steps and step % t.ckpt_every_steps == 0:
+                checkpointer.save(trainer, epoch, i + 1)
+            if t.max_steps and step >= t.max_steps:
+                done = True
+                break
+        finished_epoch = not done
+        if checkpointer:
+            checkpointer.save(trainer, epoch + 1 if finished_epoch else epoch,
+                              0 if finished_epoch else i + 1)
+        last_epoch = epoch == t.epochs - 1 or done
+        if val_loader is not None and ((t.eval_every_epochs and (epoch + 1) % t.eval_every_epochs
+                                        == 0) or last_epoch):
+            last_val = evaluate(trainer, val_loader, progress=progress)
+            log.write({"step": trainer.step_count, "epoch": epoch, **last_val})
+            if checkpointer:
+                checkpointer.save(trainer, epoch + 1, 0, metrics=last_val, best=True)
+        if done:
+            break
+    return last_val

@@ -1,0 +1,103 @@
+"""Orbax checkpoints of a Trainer: resume exactly, keep the best k by minADE6.
+
+Layout under an absolute run directory:
+    <dir>/last/<step>/   the latest checkpoints (every `ckpt_every_steps` and each epoch end)
+    <dir>/best/<step>/   the best `keep_best` by validation minADE6 (lower is better)
+Each holds `state` (params, optimizer state, BatchNorm stats, step: everything but the Frozen
+LLM arrays) and `meta` (JSON: step, epoch, batch_in_epoch, data seed, rng seed, config,
+llm_identity). The frozen block is recorded by identity only (sha256 of the weights file or
+"random:<seed>"); restoring into a model whose block has another identity is refused.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import orbax.checkpoint as ocp
+from flax import nnx
+
+from pmcore.config import config_to_dict
+from pmjax.layers import Frozen
+
+__all__ = ["CheckpointError", "Checkpointer"]
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be restored into this run."""
+
+
+def _split(state):
+    frozen, rest = nnx.split_state(state, Frozen, ...)
+    return frozen, rest
+
+
+class Checkpointer:
+    """Saves and restores Trainer state under `directory` (made absolute)."""
+
+    def __init__(self, directory: str | Path, keep_best: int = 10, keep_last: int = 2):
+        self.directory = Path(directory).expanduser().resolve()
+        self.last = ocp.CheckpointManager(
+            self.directory / "last", options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep_last, create=True))
+        self.best = ocp.CheckpointManager(
+            self.directory / "best", options=ocp.CheckpointManagerOptions(
+                max_to_keep=keep_best, best_fn=lambda m: m["minADE6"], best_mode="min",
+                create=True))
+
+    def _meta(self, trainer, step, epoch, batch_in_epoch, extra):
+        model = nnx.merge(trainer.graphdef, trainer.state)[0]
+        return {"step": int(step), "epoch": int(epoch), "batch_in_epoch": int(batch_in_epoch),
+                "data_seed": int(trainer.cfg.train.seed), "config": config_to_dict(trainer.cfg),
+                "llm_identity": model.llm_identity, **(extra or {})}
+
+    def save(self, trainer, epoch: int, batch_in_epoch: int, metrics: dict | None = None,
+             extra: dict | None = None, best: bool = False) -> int:
+        """Writes a checkpoint at the trainer's step (to best/ with `metrics` when best)."""
+        step = trainer.step_count
+        _, rest = _split(trainer.state)
+        args = ocp.args.Composite(
+            state=ocp.args.StandardSave(rest.to_pure_dict()),
+            meta=ocp.args.JsonSave(self._meta(trainer, step, epoch, batch_in_epoch, extra)))
+        mngr = self.best if best else self.last
+        mngr.save(step, args=args, metrics=dict(metrics) if best else None, force=True)
+        mngr.wait_until_finished()
+        return step
+
+    def latest_step(self) -> int | None:
+        return self.last.latest_step()
+
+    def best_steps(self) -> list[int]:
+        return list(self.best.all_steps())
+
+    def read_meta(self, step: int | None = None, best: bool = False) -> dict:
+        mngr = self.best if best else self.last
+        step = mngr.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"{mngr.directory}: no checkpoint")
+        return mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+
+    def restore(self, trainer, step: int | None = None, best: bool = False) -> dict:
+        """Loads a checkpoint into `trainer.state` (in place); returns its meta."""
+        mngr = self.best if best else self.last
+        step = mngr.latest_step() if step is None else step
+        if step is None:
+            raise CheckpointError(f"{mngr.directory}: no checkpoint to restore")
+        meta = self.read_meta(step, best)
+        model = nnx.merge(trainer.graphdef, trainer.state)[0]
+        if meta.get("llm_identity", "") != model.llm_identity:
+            raise CheckpointError(
+                f"{mngr.directory / str(step)}: trained with LLM block "
+                f"{meta.get('llm_identity')!r}, this model has {model.llm_identity!r}")
+        frozen, rest = _split(trainer.state)
+        target = jax.tree.map(ocp.utils.to_shape_dtype_struct, rest.to_pure_dict())
+        got = mngr.restore(step, args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(target)))["state"]
+        nnx.replace_by_pure_dict(rest, got)
+        trainer.state = nnx.merge_state(frozen, rest)
+        return meta
+
+    def close(self) -> None:
+        self.last.close()
+        self.best.close()

@@ -1,0 +1,225 @@
+"""`pmjax` command line: train | eval | predict | info.
+
+    pmjax train   --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--resume]
+    pmjax eval    --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
+    pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
+    pmjax info    --config FILE [--set k=v]... [--json FILE]
+
+--data: a preprocessed folder (pmcore preprocess; index.json with splits). --synthetic N:
+N synthetic AV2 scenes (plus N//4 val and test scenes) are written to <out>/data/raw and
+preprocessed into <out>/data/processed. Training writes <out>/metrics.jsonl,
+<out>/learning_curve.png, checkpoints under <out>/checkpoints and scene plots under
+<out>/plots; --ckpt defaults to <out>/checkpoints (best checkpoint, else latest).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pmjax", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True)
+    for name in ("train", "eval", "predict", "info"):
+        s = sub.add_parser(name)
+        s.add_argument("--config", required=True, help="preset name or TOML file")
+        s.add_argument("--set", action="append", default=[], metavar="K=V",
+                       help="override section.key=value (repeatable)")
+        if name == "info":
+            s.add_argument("--json", help="write the counts as JSON to this file")
+            continue
+        src = s.add_mutually_exclusive_group(required=True)
+        src.add_argument("--data", help="preprocessed data folder (index.json)")
+        src.add_argument("--synthetic", type=int, help="generate N synthetic training scenes")
+        s.add_argument("--out", required=True, help="output folder")
+        s.add_argument("--no-progress", action="store_true")
+        if name == "train":
+            s.add_argument("--resume", action="store_true", help="continue from the latest "
+                           "checkpoint in <out>/checkpoints")
+        else:
+            s.add_argument("--ckpt", help="checkpoint folder (default <out>/checkpoints)")
+            s.add_argument("--split", default="val" if name == "eval" else "test")
+    return p
+
+
+def _synthetic(out: Path, n: int, cfg) -> Path:
+    from pmcore.preprocess import preprocess
+    from pmcore.synthetic import write_synthetic
+
+    raw, proc = out / "data" / "raw", out / "data" / "processed"
+    if not (proc / "index.json").exists():
+        write_synthetic(raw, n, seed=cfg.train.seed, split="train")
+        write_synthetic(raw, max(1, n // 4), seed=cfg.train.seed + 1, split="val")
+        write_synthetic(raw, max(1, n // 4), seed=cfg.train.seed + 2, split="test")
+        summary = preprocess(raw, proc, workers=1, cfg=cfg.data, progress=True)
+        if summary.failed:
+            print(f"pmjax: {len(summary.failed)} synthetic scenes failed: {summary.failed}",
+                  file=sys.stderr)
+    return proc
+
+
+def _datasets(args, cfg):
+    from pmcore.dataset import SceneDataset
+
+    root = _synthetic(Path(args.out), args.synthetic, cfg) if args.synthetic else Path(args.data)
+    return lambda split: SceneDataset(root, cfg.data, split=split)
+
+
+def _trainer(cfg, steps_per_epoch: int):
+    from pmjax.model import build_model
+    from pmjax.train import Trainer, init_distributed, make_mesh
+
+    init_distributed()
+    import jax
+    mesh = make_mesh() if jax.device_count() > 1 else None
+    return Trainer(build_model(cfg, seed=cfg.train.seed), cfg, steps_per_epoch, mesh=mesh)
+
+
+def _loader(ds, cfg, shuffle: bool, batch_size=None):
+    import jax
+    from pmcore.batching import BatchLoader
+
+    return BatchLoader(ds, cfg, batch_size=batch_size, seed=cfg.train.seed, shuffle=shuffle,
+                       drop_last=shuffle and jax.device_count() > 1,
+                       rank=jax.process_index(), world=jax.process_count())
+
+
+def _plots(trainer, loader, out: Path, n: int) -> None:
+    import jax
+    from pmcore.metrics import softmax
+    from pmcore.viz import batch_item, plot_scene
+
+    done = 0
+    for batch in loader.epoch(0):
+        pred = jax.device_get(trainer.predict(batch))
+        for b in range(batch["x_valid"].shape[1]):
+            if done >= n:
+                return
+            plot_scene(batch_item(batch, b), pred["y_hat"][b], softmax(pred["pi"][b:b + 1])[0],
+                       path=out / f"scene_{batch['scenario_id'][b]}.png")
+            done += 1
+
+
+def _restore(trainer, args):
+    from pmjax.checkpoint import Checkpointer
+
+    ck = Checkpointer(args.ckpt or Path(args.out) / "checkpoints")
+    best = bool(ck.best_steps())
+    meta = ck.restore(trainer, best=best)
+    print(f"pmjax: restored step {meta['step']} ({'best' if best else 'latest'}) from "
+          f"{ck.directory}")
+    ck.close()
+
+
+def _cmd_train(args, cfg) -> int:
+    from pmcore.viz import plot_learning_curve
+    from pmjax.checkpoint import Checkpointer
+    from pmjax.train import fit
+
+    out = Path(args.out).resolve()
+    datasets = _datasets(args, cfg)
+    train_ds = datasets("train")
+    if len(train_ds) == 0:
+        print("pmjax: no training scenes", file=sys.stderr)
+        return 2
+    val_ds = datasets("val")
+    train_loader = _loader(train_ds, cfg, shuffle=True)
+    val_loader = _loader(val_ds if len(val_ds) else train_ds, cfg, False, cfg.eval.batch_size)
+    trainer = _trainer(cfg, len(train_loader))
+    ck = Checkpointer(out / "checkpoints", keep_best=cfg.train.keep_best)
+    start_epoch = start_batch = 0
+    if args.resume and ck.latest_step() is not None:
+        meta = ck.restore(trainer)
+        start_epoch, start_batch = meta["epoch"], meta["batch_in_epoch"]
+        print(f"pmjax: resumed at step {meta['step']}, epoch {start_epoch}")
+    (out / "config.json").write_text(json.dumps(
+        __import__("pmcore.config", fromlist=["x"]).config_to_dict(cfg), indent=1))
+    val = fit(trainer, train_loader, out, val_loader, ck, start_epoch, start_batch,
+              progress=not args.no_progress)
+    ck.close()
+    plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png")
+    _plots(trainer, val_loader, out / "plots", cfg.eval.plot_scenes)
+    print(json.dumps(val, indent=1))
+    return 0
+
+
+def _cmd_eval(args, cfg) -> int:
+    from pmjax.train import evaluate
+
+    out = Path(args.out).resolve()
+    ds = _datasets(args, cfg)(args.split)
+    if len(ds) == 0:
+        print(f"pmjax: no {args.split} scenes", file=sys.stderr)
+        return 2
+    loader = _loader(ds, cfg, False, cfg.eval.batch_size)
+    trainer = _trainer(cfg, 1)
+    _restore(trainer, args)
+    metrics = evaluate(trainer, loader, progress=not args.no_progress)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"eval_{args.split}.json").write_text(json.dumps(metrics, indent=1))
+    _plots(trainer, loader, out / "plots", cfg.eval.plot_scenes)
+    print(json.dumps(metrics, indent=1))
+    return 0
+
+
+def _cmd_predict(args, cfg) -> int:
+    import jax
+    from tqdm import tqdm
+
+    from pmjax.submission import to_global, write_submission
+
+    out = Path(args.out).resolve()
+    ds = _datasets(args, cfg)(args.split)
+    if len(ds) == 0:
+        print(f"pmjax: no {args.split} scenes", file=sys.stderr)
+        return 2
+    loader = _loader(ds, cfg, False, cfg.eval.batch_size)
+    trainer = _trainer(cfg, 1)
+    _restore(trainer, args)
+    rows = []
+    for batch in tqdm(loader.epoch(0), total=len(loader), disable=args.no_progress):
+        pred = jax.device_get(trainer.predict(batch))
+        traj = to_global(pred["y_hat"], batch["origin"][-1], batch["theta"][-1])
+        for b in range(traj.shape[0]):
+            rows.append((batch["scenario_id"][b], batch["focal_track_id"][b], traj[b],
+                         pred["pi"][b]))
+    path = write_submission(out / "submission.parquet", rows)
+    print(f"pmjax: wrote {len(rows)} scenario predictions to {path}")
+    return 0
+
+
+def _cmd_info(args, cfg) -> int:
+    from flax import nnx
+
+    from pmjax.info import param_counts
+    from pmjax.model import PanguMotion
+
+    model = nnx.eval_shape(lambda: PanguMotion(cfg, rngs=nnx.Rngs(0)))
+    counts = param_counts(model)
+    text = json.dumps(counts, indent=1)
+    if args.json:
+        Path(args.json).write_text(text)
+    print(text)
+    return 0
+
+
+def main(argv=None) -> int:
+    from pmcore.config import ConfigError, load_config
+
+    args = _parser().parse_args(argv)
+    try:
+        cfg = load_config(args.config, args.set)
+    except ConfigError as e:
+        print(f"pmjax: {e}", file=sys.stderr)
+        return 2
+    return {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict,
+            "info": _cmd_info}[args.cmd](args, cfg)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
