@@ -192,3 +192,56 @@ def test_taps_and_memory_shapes():
     R = torch.stack([torch.stack([th.cos(), -th.sin()], -1), torch.stack([th.sin(), th.cos()], -1)], -2)
     back = torch.einsum("bkfi,bij->bkfj", mem["glo_y_hat"], R)
     torch.testing.assert_close(back, out["y_hat"].detach(), atol=1e-5, rtol=1e-5)
+
+
+SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
+
+
+def test_real_samples_batched_equals_alone(tmp_path):
+    """The three real AV2 samples with targets: each scene's outputs (3 frames, eval mode) are
+    the same batched together (padded to the largest) as alone."""
+    if not SAMPLES.is_dir():
+        pytest.skip(f"{SAMPLES} absent (needs ../shared)")
+    from pmcore.batching import collate
+    from pmcore.contract import model_arrays
+    from pmcore.dataset import SceneDataset
+    from pmcore.preprocess import preprocess
+
+    cfg = tiny("model.trajectory_stream=true")
+    preprocess(SAMPLES, tmp_path, cfg=cfg.data, progress=False, split="train")
+    ids = ["00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff", "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca",
+           "0a1e6f0a-1817-4a98-b02e-db8c9327d151"]
+    files = [next(tmp_path.rglob(f"{i}.npz")) for i in ids]
+    ds = SceneDataset(files, cfg.data)
+    samples = [ds[i] for i in range(3)]
+    model = quiet_build(cfg).eval()
+
+    def run(batch):
+        arrays, mem = model_arrays(batch), None
+        with torch.no_grad():
+            for g in range(cfg.data.num_frames):
+                out, mem = model(frame(arrays, g), mem)
+        return out
+
+    together = run(collate(samples, cfg))
+    assert together["y_hat"].shape == (3, 6, 60, 2) and torch.isfinite(together["y_hat"]).all()
+    for b, s in enumerate(samples):
+        alone = run(collate([s], cfg))
+        torch.testing.assert_close(together["y_hat"][b], alone["y_hat"][0], atol=5e-5, rtol=1e-4)
+        torch.testing.assert_close(together["pi"][b], alone["pi"][0], atol=5e-5, rtol=1e-4)
+
+
+def test_bfloat16_llm_block_close_to_float32():
+    cfg32 = tiny()
+    cfg16 = tiny("llm.compute_dtype=bfloat16")
+    b = fake_batch(cfg32, B=2, N=5, M=7)
+    outs = []
+    for cfg in (cfg32, cfg16):
+        model = quiet_build(cfg).eval()
+        with torch.no_grad():
+            out, _ = model(frame(b, 0), None, taps=True)
+        outs.append(out)
+    assert outs[1]["taps"]["llm"].dtype == torch.float32  # back to float32 after the block
+    a, c = outs[0]["taps"]["llm"], outs[1]["taps"]["llm"]
+    rel = float((a - c).norm() / a.norm())
+    assert 0 < rel < 2e-2, rel
