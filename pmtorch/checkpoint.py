@@ -98,7 +98,7 @@ def restore_checkpoint(path: str | Path, model, optimizer=None, restore_rng: boo
             raise CheckpointError(f"{spath}: {k} has shape {tuple(ms[k].shape)}, model "
                                   f"expects {tuple(v.shape)}")
     m.load_state_dict(ms, strict=False)
-    if optimizer is not None:
+    if optimizer is not None and side.get("optimizer_groups"):  # absent: a weights-only file
         state: dict[int, dict] = {}
         for k, v in tensors.items():
             if k.startswith("optim/"):

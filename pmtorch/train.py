@@ -189,7 +189,8 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
     step, start_epoch, skip = 0, 0, 0
     if resume is not None:
         side = restore_checkpoint(resume, model, opt)
-        step, start_epoch, skip = side["step"], side["epoch"], side["batch_in_epoch"]
+        step = int(side.get("step", 0))
+        start_epoch, skip = int(side.get("epoch", 0)), int(side.get("batch_in_epoch", 0))
         echo(f"resumed from {resume} at step {step}, epoch {start_epoch}, batch {skip}")
 
     def meta(epoch, pos):
