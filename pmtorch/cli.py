@@ -7,6 +7,8 @@
     pmtorch predict [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
                     [--split test] [--json [FILE]]      -> DIR/submission.parquet (AV2 format)
     pmtorch info    --config NAME [--set k=v ...] [--json [FILE]]
+    pmtorch bench   [--config NAME] [--set k=v ...] [--batch B] [--steps S]
+                    [--data DIR | --synthetic N] [--json [FILE]]    (pmtorch.bench.run_bench)
 
 Data parallel training: `torchrun --nproc-per-node N -m pmtorch train ...` (hccl on NPU, nccl on
 CUDA, gloo on CPU). Exit status 2 for a usage or data error, with the reason on stderr.
@@ -190,7 +192,15 @@ def _info(args) -> int:
     _emit(args, counts)
     return 0
 
-COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info}
+def _bench(args) -> int:
+    from pmcore.bench import bench_cli
+    from pmtorch.bench import run_bench
+
+    return bench_cli(args, run_bench)
+
+
+COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info,
+            "bench": _bench}
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0])
@@ -219,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
         s.add_argument("--checkpoint", default=None, help="pmtorch checkpoint (sidecar .json)")
         s.add_argument("--split", default=split)
     common(sub.add_parser("info", help="parameter counts per top-level module"), data=False)
+    from pmcore.bench import add_bench_arguments
+
+    add_bench_arguments(sub.add_parser("bench", help="throughput, latency, LLM block rate"))
     return p
 
 def main(argv=None) -> int:
