@@ -9,9 +9,10 @@ Numerics policy: float32, dropout / drop-path off (rates set to 0), torch matmul
     grad/{torch key}     gradient of each trainable parameter, relative to its norm
     step/{torch key}     each trainable parameter after one optimizer step
 
-Tolerances (DESIGN.md "Tolerances"): taps 1e-5 max abs, gradients 1e-4 relative to the
-gradient's norm, parameters after one step 1e-6; `--tol pattern=value` overrides (fnmatch on the
-row name). The first failing row in table order is named; exit status 1 on any failure.
+Tolerances (DESIGN.md "Tolerances"): taps 1e-5 max abs; gradients 1e-4 relative to the
+gradient's norm; parameters after one step (both optimizers fed pmtorch's gradients) 1e-6 max abs;
+loss 1e-6 and BatchNorm running statistics 1e-5 relative to their magnitude (table suffix r; n for
+norm-relative). `--tol pattern=value` overrides (fnmatch on the row name). The first failing row in table order is named; exit status 1 on any failure.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import numpy as np
 __all__ = ["Row", "DEFAULT_TOLS", "parity_config", "build_pair", "forward_rows",
            "train_rows", "run_check", "format_table", "first_failure", "main_check", "load_batch"]
 
-DEFAULT_TOLS = {"tap": 1e-5, "loss": 1e-5, "grad": 1e-4, "step": 1e-6}
+DEFAULT_TOLS = {"tap": 1e-5, "loss": 1e-6, "bn": 1e-5, "grad": 1e-4, "step": 1e-6}
 
 
 @dataclasses.dataclass
@@ -54,7 +55,8 @@ def _tol_for(name: str, kind: str, overrides: dict[str, float]) -> float:
 
 def compare(name: str, ref, got, tol: float, metric: str = "abs") -> Row:
     """ref: the source twin's array, got: the converted twin's. metric "abs" bounds max |diff|;
-    "norm" bounds max |diff| / ||ref||_2 (gradients)."""
+    "rel" max |diff| / max |ref| (loss, BatchNorm statistics); "norm" max |diff| / ||ref||_2
+    (gradients)."""
     a = np.asarray(ref, np.float64)
     b = np.asarray(got, np.float64)
     if a.shape != b.shape:
@@ -67,6 +69,10 @@ def compare(name: str, ref, got, tol: float, metric: str = "abs") -> Row:
     max_abs = float(np.nan_to_num(d, nan=0.0, posinf=0.0).max())
     if metric == "norm":
         scale = float(np.linalg.norm(a))
+        max_rel = max_abs / scale if scale > 0 else (0.0 if max_abs == 0 else float("inf"))
+        err = max_rel
+    elif metric == "rel":  # relative to the array's largest magnitude
+        scale = float(np.abs(a[np.isfinite(a)]).max()) if np.isfinite(a).any() else 0.0
         max_rel = max_abs / scale if scale > 0 else (0.0 if max_abs == 0 else float("inf"))
         err = max_rel
     else:
@@ -234,7 +240,7 @@ def format_table(rows: list[Row]) -> str:
     lines = [f"{'tap':<{w}}  {'shape':<18} {'max abs':>10} {'max rel':>10} {'tol':>8}  ok"]
     for r in rows:
         shape = "x".join(map(str, r.shape)) or "()"
-        tol = f"{r.tol:.0e}" + ("n" if r.metric == "norm" else "")
+        tol = f"{r.tol:.0e}" + {"norm": "n", "rel": "r"}.get(r.metric, "")
         lines.append(f"{r.name:<{w}}  {shape:<18} {r.max_abs:>10.3g} {r.max_rel:>10.3g} "
                      f"{tol:>8}  {'ok' if r.ok else 'FAIL'}{'  ' + r.note if r.note else ''}")
     return "\n".join(lines)

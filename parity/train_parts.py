@@ -2,9 +2,9 @@
 
 Both twins run the G frames in train mode (BatchNorm batch statistics; dropout is already off)
 with the undetached memory, each with its own loss code (`pmtorch.loss.clip_loss`,
-`pmjax.loss.frame_loss` summed over the same frames). Gradients are mapped to torch keys with
-parity.naming and compared relative to the gradient's norm. The step is each twin's own
-optimizer (AdamW, weight-decay groups, gradient clipping) at the epoch-0 learning rate.
+`pmjax.loss.clip_loss`). Gradients are mapped to torch keys with parity.naming and compared
+relative to the gradient's norm (floored at GRAD_FLOOR x the global norm). The step is each
+twin's own optimizer (clip, AdamW with weight-decay groups) at the epoch-0 learning rate.
 Parts whose pmjax module does not exist yet come out as rows marked "skipped".
 """
 
@@ -16,7 +16,9 @@ import numpy as np
 
 from parity import naming
 
-__all__ = ["loss_grads_step"]
+__all__ = ["loss_grads_step", "GRAD_FLOOR"]
+
+GRAD_FLOOR = 1e-3
 
 
 def _skip(Row, name: str, why: str):
@@ -46,31 +48,39 @@ def _torch_part(t, arrays, cfg):
 
 
 def _jax_loss_fn(jloss, arrays, cfg):
+    """The twin's own pmjax.loss.clip_loss (falls back to summing frame_loss over the frames
+    pmtorch trains when clip_loss is absent)."""
     import jax.numpy as jnp
 
-    frames_rule = getattr(jloss, "frames_trained", None)
-    if frames_rule is None:
-        from pmtorch.loss import frames_trained as frames_rule
-    frames = frames_rule(cfg)
-    G = cfg.data.num_frames
-    run = range(G) if len(frames) > 1 else frames
+    batch = {k: jnp.asarray(v) for k, v in arrays.items()}
+    if hasattr(jloss, "clip_loss"):
+        return lambda model: jloss.clip_loss(model, batch, cfg, train=True)[0]
+    from pmtorch.loss import frames_trained
+
+    frames = frames_trained(cfg)
+    run = range(cfg.data.num_frames) if len(frames) > 1 else frames
 
     def f(model):
         memory, total = None, 0.0
         for g in run:
-            fr = {k: jnp.asarray(v[g]) for k, v in arrays.items()}
+            fr = {k: v[g] for k, v in batch.items()}
             out, memory = model(fr, memory, train=True)
-            loss, _ = jloss.frame_loss(out, fr, cfg)
-            total = total + loss
+            total = total + jloss.frame_loss(out, fr, cfg)[0]
         return total
     return f
 
 
 def _jax_part(j, arrays, cfg, jloss):
+    """(loss, {path: grad Variable}, grads State) through one jitted value_and_grad."""
     from flax import nnx
 
     f = _jax_loss_fn(jloss, arrays, cfg)
-    loss, grads = nnx.value_and_grad(f, argnums=nnx.DiffState(0, nnx.Param))(j)
+
+    @nnx.jit
+    def vg(model):
+        return nnx.value_and_grad(f, argnums=nnx.DiffState(0, nnx.Param))(model)
+
+    loss, grads = vg(j)
     flat = {tuple(p): v for p, v in nnx.to_flat_state(grads)}
     return float(loss), flat, grads
 
@@ -85,22 +95,30 @@ def _grads_by_torch_key(table, flat):
 
 def _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row):
     import torch
+    from flax import nnx
 
     jopt = _module("pmjax.optim")
     if jopt is None:
         return [_skip(Row, "step/*", "pmjax.optim not written yet")]
     from pmtorch.optim import clip_gradients, make_optimizer
 
-    opt = make_optimizer(t, cfg.train)
+    # The jax optimizer gets pmtorch's gradients, so that this part tests the optimizers alone:
+    # AdamW's first step is g / (|g| + eps) elementwise, which turns the rounding noise of a
+    # near-zero gradient into a +-lr step (the gradients are compared above).
+    import jax.numpy as jnp
+
+    table = naming.key_table(t)
+    by_path = {e.path: k for k, e in table.items() if e.kind == "param"}
+    tg = {k: p.grad for k, p in t.named_parameters() if p.requires_grad}
+    for path, var in nnx.to_flat_state(grads_state):
+        key = by_path[tuple(path)]
+        g = tg[key].detach().numpy() if tg[key] is not None else np.zeros(var.get_value().shape, np.float32)
+        var.set_value(jnp.asarray(np.ascontiguousarray(naming._forward(g, table[key].transform))))
+    opt = make_optimizer(t, cfg.train)  # epoch-0 learning rate
     clip_gradients(t.parameters(), cfg.train.grad_clip)
     opt.step()
-    try:
-        jopt.parity_step(j, grads_state, cfg.train)  # the twin's own: clip + AdamW at epoch 0
-    except AttributeError:
-        return [_skip(Row, "step/*", "pmjax.optim has no parity_step(model, grads, train_cfg)")]
-    table = naming.key_table(t)
-    from flax import nnx
-
+    jo = jopt.make_optimizer(j, cfg, 1)  # clip -> AdamW, step 0 = epoch 0
+    jo.update(j, grads_state)
     flat = {tuple(p): v for p, v in nnx.to_flat_state(nnx.state(j))}
     rows = []
     with torch.no_grad():
@@ -124,16 +142,28 @@ def loss_grads_step(t, j, batch, cfg, tols, compare, tol_for, Row) -> list:
         return [_skip(Row, "loss", "pmjax.loss not written yet")]
     t_loss, t_grads = _torch_part(t, arrays, cfg)
     j_loss, j_flat, grads_state = _jax_part(j, arrays, cfg, jloss)
-    rows = [compare("loss", np.float64(t_loss), np.float64(j_loss), tol_for("loss", "loss", tols))]
+    rows = [compare("loss", np.float64(t_loss), np.float64(j_loss), tol_for("loss", "loss", tols),
+                    metric="rel")]
     table = naming.key_table(t)
     jg = _grads_by_torch_key(table, j_flat)
+    # A gradient that is zero in exact arithmetic (k_proj biases under softmax, biases ahead of
+    # a train-mode BatchNorm, the single pi logit bias) is rounding noise in both twins; its
+    # error is measured against GRAD_FLOOR x the global gradient norm instead of its own norm.
+    total = float(np.sqrt(sum(float(np.sum(np.square(g, dtype=np.float64))) for g in t_grads.values())))
+    floor = GRAD_FLOOR * total
     for key, g in t_grads.items():
         n = f"grad/{key}"
         if key not in jg:
             rows.append(Row(n, g.shape, float("inf"), float("inf"), 0.0, False,
                             note="no pmjax gradient"))
             continue
-        rows.append(compare(n, g, jg[key], tol_for(n, "grad", tols), metric="norm"))
+        r = compare(n, g, jg[key], tol_for(n, "grad", tols), metric="norm")
+        norm = float(np.linalg.norm(g.astype(np.float64)))
+        if norm < floor:
+            r.max_rel = r.max_abs / floor if floor > 0 else r.max_abs
+            r.ok = r.max_rel <= r.tol
+            r.note = f"~zero gradient (norm {norm:.1e}); relative to {GRAD_FLOOR:g} x global norm"
+        rows.append(r)
     from flax import nnx
 
     flat = {tuple(p): v for p, v in nnx.to_flat_state(nnx.state(j))}
@@ -142,5 +172,5 @@ def loss_grads_step(t, j, batch, cfg, tols, compare, tol_for, Row) -> list:
         if e.kind == "buffer" and e.path is not None:
             n = f"bn/{key}"
             rows.append(compare(n, sd[key].numpy(), np.asarray(flat[e.path].get_value()),
-                                tol_for(n, "tap", tols)))
+                                tol_for(n, "bn", tols), metric="rel"))
     return rows + _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row)

@@ -6,6 +6,8 @@ the converters assign every leaf, so nothing of an initialised model would survi
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from parity import naming
 
 __all__ = ["jax_skeleton", "torch_to_jax_model", "jax_to_torch_model", "torch_skeleton"]
@@ -53,19 +55,27 @@ def _jax_checkpoint():
 
 
 def save_jax_checkpoint(torch_model, dst, meta: dict):
-    """Writes torch_model's values as a pmjax checkpoint at `dst` (pmjax.checkpoint)."""
-    ck = _jax_checkpoint()
-    j, _ = torch_to_jax_model(torch_model)
-    return ck.save_checkpoint(dst, j, None, meta=meta)
+    """Writes torch_model's values as a pmjax checkpoint directory `dst` (fresh optimizer)."""
+    import tempfile
+
+    from pmtorch.checkpoint import save_checkpoint
+
+    with tempfile.TemporaryDirectory() as tmp:
+        save_checkpoint(Path(tmp) / "ck", torch_model, None, meta=meta)
+        return torch_ckpt_to_jax(Path(tmp) / "ck", dst)
 
 
 def torch_ckpt_to_jax(src, dst):
-    """`parity convert torch2jax SRC DST`: see save_jax_checkpoint."""
+    """`parity convert torch2jax SRC DST` (parity.ckpt)."""
     _jax_checkpoint()
-    raise NotImplementedError("torch2jax checkpoint conversion awaits pmjax.checkpoint")
+    from parity.ckpt import torch_ckpt_to_jax as f
+
+    return f(src, dst)
 
 
 def jax_ckpt_to_torch(src, dst):
-    """`parity convert jax2torch SRC DST`."""
+    """`parity convert jax2torch SRC DST` (parity.ckpt)."""
     _jax_checkpoint()
-    raise NotImplementedError("jax2torch checkpoint conversion awaits pmjax.checkpoint")
+    from parity.ckpt import jax_ckpt_to_torch as f
+
+    return f(src, dst)
