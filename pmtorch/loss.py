@@ -45,6 +45,7 @@ def frame_loss(outputs: dict, frame: dict, cfg=None, others_denominator=None):
     sl1 = F.smooth_l1_loss(outputs["y_hat_others"], target[:, 1:], beta=1.0,
                            reduction="none")                                 # (B, N-1, F, 2)
     denom = mask.sum() if others_denominator is None else others_denominator
+    denom = torch.as_tensor(denom, device=sl1.device).to(sl1.dtype)
     others = (sl1 * mask[..., None]).sum() / (2 * torch.clamp(denom, min=1))
     return reg + cls + others, {"reg": reg, "cls": cls, "others": others}
 

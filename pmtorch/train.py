@@ -21,7 +21,7 @@ import torch.distributed as dist
 from torch import nn
 
 from pmcore.contract import model_arrays
-from pmcore.metrics import MetricAccumulator
+from pmcore.metrics import MetricAccumulator, forecast_metric_values
 
 from .checkpoint import BestK, restore_checkpoint, save_checkpoint
 from .device import distributed_backend, select_device
@@ -86,6 +86,11 @@ def wrap_model(model, info: DistInfo) -> nn.Module:
     return runner
 
 
+def _reduce_dtype(device) -> torch.dtype:
+    """float64 for the all-reduced statistics, float32 on NPU (HCCL's float64 support varies)."""
+    return torch.float32 if torch.device(device).type == "npu" else torch.float64
+
+
 def _arrays(batch: dict, device) -> dict[str, torch.Tensor]:
     return to_tensors(model_arrays(batch), device)
 
@@ -94,8 +99,9 @@ def _global_denominators(arrays: dict, cfg, world: int):
     """Per frame: global count of valid other-agent targets / world (None on one process)."""
     if world <= 1:
         return None
-    counts = torch.stack([others_count({"target_valid": arrays["target_valid"][g]})
-                          for g in range(cfg.data.num_frames)]).double()
+    tv = arrays["target_valid"]                                              # (G, B, N, F)
+    counts = torch.stack([others_count({"target_valid": tv[g]})
+                          for g in range(cfg.data.num_frames)]).to(_reduce_dtype(tv.device))
     dist.all_reduce(counts)
     return [c / world for c in counts]
 
@@ -117,7 +123,8 @@ def train_step(runner: nn.Module, optimizer, batch: dict, cfg, info: DistInfo | 
     row = {"loss": loss.detach(), "reg": sum(p["reg"].detach() for p in parts),
            "cls": sum(p["cls"].detach() for p in parts),
            "others": sum(p["others"].detach() for p in parts)}
-    vals = torch.stack([torch.as_tensor(v, dtype=torch.float64) for v in row.values()])
+    vals = torch.stack([torch.as_tensor(v, dtype=_reduce_dtype(info.device), device=info.device)
+                        for v in row.values()])
     if info.world > 1:
         dist.all_reduce(vals)
         vals /= info.world
@@ -147,9 +154,13 @@ def evaluate(model, batches, cfg, info: DistInfo | None = None, on_batch=None) -
             on_batch(batch, out)
         if "target" in batch:
             acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], cfg.eval)
-    if info.world > 1:
-        names, arr = acc.state()
-        t = torch.from_numpy(arr).to(info.device if info.device.type != "cpu" else "cpu")
+    if info.world > 1:  # the same names on every rank, even one that saw no target
+        K, F_ = cfg.model.num_modes, cfg.data.future_steps
+        names = sorted(forecast_metric_values(np.zeros((1, K, F_, 2)), np.zeros((1, K)),
+                                              np.zeros((1, F_, 2)), cfg.eval))
+        arr = np.array([[acc.sums.get(n, 0.0) for n in names],
+                        [acc.counts.get(n, 0) for n in names]], np.float64)
+        t = torch.from_numpy(arr).to(device=info.device, dtype=_reduce_dtype(info.device))
         dist.all_reduce(t)
         acc = MetricAccumulator.from_state(names, t.cpu().numpy())
     return acc.compute()
