@@ -67,7 +67,8 @@ class DecoderLayer(nn.Module):
 
 class LLMStack(nn.Module):
     """layers[j] then the unit RMSNorm `norm` (weight fixed at ones). Frozen: requires_grad
-    is False for every parameter, and `train()` keeps it in eval mode."""
+    is False for every parameter, and `train()` keeps it in eval mode. With llm.pack_tokens
+    only the real tokens are computed (pmtorch.packing.fast_llm; padded rows come out zero)."""
 
     def __init__(self, cfg: LLMConfig):
         super().__init__()
@@ -81,7 +82,13 @@ class LLMStack(nn.Module):
     def train(self, mode: bool = True):
         return super().train(False)
 
+    handles_pack_tokens = True  # llm.pack_tokens: the packed forward of pmtorch.packing
+
     def forward(self, x, kv_valid=None, taps=None):
+        if self.cfg.pack_tokens:
+            from .packing import fast_llm
+
+            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps)
         for j, layer in enumerate(self.layers):
             x = layer(x, kv_valid=kv_valid)
             if taps is not None:

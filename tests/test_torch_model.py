@@ -31,6 +31,10 @@ RENAME = {"pangu_dim_mapper1": "llm_in", "pangu": "llm", "pangu_dim_mapper2": "l
           "llama_dim_mapper1": "llm_in", "llama": "llm", "llama_dim_mapper2": "llm_out"}
 
 
+NO_DROP = ("model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
+           "model.agent_drop_path=0.0")
+
+
 def tiny(*overrides):
     return load_config("tiny", list(overrides))
 
@@ -245,3 +249,22 @@ def test_bfloat16_llm_block_close_to_float32():
     a, c = outs[0]["taps"]["llm"], outs[1]["taps"]["llm"]
     rel = float((a - c).norm() / a.norm())
     assert 0 < rel < 2e-2, rel
+
+
+def test_pack_tokens_same_outputs_and_gradients():
+    """llm.pack_tokens computes only real tokens; outputs and trainable gradients are those of
+    the padded grid."""
+    from pmtorch.loss import clip_loss
+    cfgs = [tiny(*NO_DROP), tiny(*NO_DROP, "llm.pack_tokens=true")]
+    b = fake_batch(cfgs[0], B=2, N=5, M=7, n_valid=[5, 2], m_valid=[7, 3], seed=4)
+    res = []
+    for cfg in cfgs:
+        model = quiet_build(cfg).train()
+        loss, _, out = clip_loss(model, b, cfg)
+        loss.backward()
+        res.append((loss, out, {n: p.grad for n, p in model.named_parameters() if p.requires_grad}))
+    (l0, o0, g0), (l1, o1, g1) = res
+    torch.testing.assert_close(l0, l1, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(o0["y_hat"], o1["y_hat"], atol=1e-5, rtol=1e-5)
+    for k in g0:
+        torch.testing.assert_close(g0[k], g1[k], atol=1e-5, rtol=1e-4, msg=k)
