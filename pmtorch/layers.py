@@ -137,7 +137,14 @@ class BatchNorm(nn.BatchNorm1d):
 
         if not (self.sync and self.training and dist.is_available() and dist.is_initialized()):
             return super().forward(x)
-        from torch.distributed.nn.functional import all_reduce
+        import warnings
+
+        from torch.distributed.nn.functional import all_reduce as _all_reduce
+
+        def all_reduce(t, group):  # autograd-aware; its deprecation notice would flood logs
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", FutureWarning)
+                return _all_reduce(t, group=group)
 
         grp = self.sync_group or dist.group.WORLD
         n = torch.tensor([float(x.shape[0])], device=x.device, dtype=x.dtype)
