@@ -61,6 +61,8 @@ class Checkpointer:
             state=ocp.args.StandardSave(rest.to_pure_dict()),
             meta=ocp.args.JsonSave(self._meta(trainer, step, epoch, batch_in_epoch, extra)))
         mngr = self.best if best else self.last
+        if step in mngr.all_steps():  # e.g. a step checkpoint that is also the epoch end
+            mngr.delete(step)
         mngr.save(step, args=args, metrics=dict(metrics) if best else None, force=True)
         mngr.wait_until_finished()
         return step

@@ -4,6 +4,7 @@
     pmjax eval    --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
     pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
     pmjax info    --config FILE [--set k=v]... [--json FILE]
+    pmjax bench   (pmcore.bench.add_bench_arguments flags; pmjax.bench.run_bench)
 
 --data: a preprocessed folder (pmcore preprocess; index.json with splits). --synthetic N:
 N synthetic AV2 scenes (plus N//4 val and test scenes) are written to <out>/data/raw and
@@ -44,6 +45,8 @@ def _parser() -> argparse.ArgumentParser:
         else:
             s.add_argument("--ckpt", help="checkpoint folder (default <out>/checkpoints)")
             s.add_argument("--split", default="val" if name == "eval" else "test")
+    from pmcore.bench import add_bench_arguments
+    add_bench_arguments(sub.add_parser("bench", help="timings (pmjax.bench)"))
     return p
 
 
@@ -212,6 +215,10 @@ def main(argv=None) -> int:
     from pmcore.config import ConfigError, load_config
 
     args = _parser().parse_args(argv)
+    if args.cmd == "bench":
+        from pmcore.bench import bench_cli
+        from pmjax.bench import run_bench
+        return bench_cli(args, run_bench)
     try:
         cfg = load_config(args.config, args.set)
     except ConfigError as e:

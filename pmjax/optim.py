@@ -7,6 +7,7 @@ nnx.Param, so `nnx.Optimizer(model, tx, wrt=nnx.Param)` holds no state for them.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -72,8 +73,12 @@ def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
     return optax.GradientTransformation(init, update)
 
 
+@functools.lru_cache(maxsize=32)
 def make_tx(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
-    """clip(grad_clip) -> AdamW(lr of epoch = step // steps_per_epoch, masked decay)."""
+    """clip(grad_clip) -> AdamW(lr of epoch = step // steps_per_epoch, masked decay).
+
+    Cached: the same (cfg, steps_per_epoch) gives the same object, so optimizers of equal
+    models have equal graph definitions and share one compiled train step."""
     t = cfg.train
     spe = max(int(steps_per_epoch), 1)
 
