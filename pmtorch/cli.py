@@ -52,6 +52,14 @@ def _model_from(args, info):
     from pmtorch.model import build_model
 
     side = None
+    if not args.checkpoint:  # default: the best (else last) checkpoint of a run in --out
+        ck = Path(args.out) / "checkpoints"
+        if (ck / "best.json").exists() and json.loads((ck / "best.json").read_text()):
+            args.checkpoint = str(ck / json.loads((ck / "best.json").read_text())[0]["name"])
+        elif (ck / "last.json").exists():
+            args.checkpoint = str(ck / "last")
+        if args.checkpoint:
+            print(f"pmtorch {args.command}: using checkpoint {args.checkpoint}", file=sys.stderr)
     if args.checkpoint:
         p = Path(args.checkpoint)
         jp = Path(str(p)[: -len(".safetensors")] + ".json") if str(p).endswith(".safetensors") \
@@ -226,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     for name, split in (("eval", "val"), ("predict", "test")):
         s = sub.add_parser(name, help=f"{name} on a split (default {split})")
         common(s)
-        s.add_argument("--checkpoint", default=None, help="pmtorch checkpoint (sidecar .json)")
+        s.add_argument("--checkpoint", default=None,
+                       help="pmtorch checkpoint (default: best, else last, in --out/checkpoints)")
         s.add_argument("--split", default=split)
     common(sub.add_parser("info", help="parameter counts per top-level module"), data=False)
     from pmcore.bench import add_bench_arguments

@@ -69,6 +69,11 @@ def test_train_eval_predict(tmp_path):
         # the checkpoint restores exactly what training evaluated last
         assert json.loads(ev.read_text())["metrics"]["minADE6"] == pytest.approx(
             rep["metrics"]["minADE6"], rel=1e-6)
+        # without --checkpoint, eval takes the best checkpoint of the run in --out
+        assert main(["eval", "--data", str(pre), "--out", str(run), "--json", str(ev),
+                     "--quiet"]) == 0
+        assert json.loads(ev.read_text())["metrics"]["minADE6"] == pytest.approx(
+            min(r["minADE6"] for r in rep["history"]), rel=1e-6)
         write_synthetic(tmp_path / "test_raw", 2, seed=5, split="test")
         assert main(["predict", "--checkpoint", last, "--data", str(tmp_path / "test_raw"),
                      "--out", str(tmp_path / "p"), "--quiet"]) == 0
