@@ -105,13 +105,26 @@ def _plots(model, cfg, loader, out: Path, limit: int) -> list[str]:
                 return paths
     return paths
 
+def _single_process(args):
+    """eval / predict run in one process: under torchrun, rank 0 works and the others exit."""
+    import os
+
+    from pmtorch.device import select_device
+    from pmtorch.train import DistInfo
+
+    if int(os.environ.get("RANK", "0")) != 0:
+        return None
+    device, msg = select_device(args.device)
+    return DistInfo(device=device, message=msg)
+
+
 def _train(args) -> int:
     import torch
 
     from pmtorch.data import prepare_data, split_dataset
     from pmtorch.info import param_counts
     from pmtorch.model import build_model
-    from pmtorch.train import fit, init_distributed
+    from pmtorch.train import DistInfo, fit, init_distributed
 
     info = init_distributed(args.device)
     cfg = _config(args)
@@ -128,7 +141,9 @@ def _train(args) -> int:
     say(f"parameters: {counts['trainable']:,} trainable, {counts['frozen']:,} frozen")
     res = fit(model, cfg, _loader(train_ds, cfg, info, True), _loader(val_ds, cfg, info, False),
               out, info, resume=args.resume, progress=not args.quiet, echo=say)
-    plots = _plots(model, cfg, _loader(val_ds, cfg, info, False), out,
+    if info.world > 1:
+        torch.distributed.destroy_process_group()
+    plots = _plots(model, cfg, _loader(val_ds, cfg, DistInfo(device=info.device), False), out,
                    cfg.eval.plot_scenes) if info.main else []
     final = res["history"][-1] if res["history"] else {}
     if info.main:
@@ -141,12 +156,11 @@ def _train(args) -> int:
 
 def _eval(args) -> int:
     from pmtorch.data import prepare_data, split_dataset
-    from pmtorch.train import DistInfo, evaluate, init_distributed
+    from pmtorch.train import evaluate
 
-    info = init_distributed(args.device)
-    if info.world > 1 and not info.main:
+    info = _single_process(args)
+    if info is None:
         return 0
-    info = DistInfo(device=info.device, message=info.message)
     model, cfg = _model_from(args, info)
     out = Path(args.out)
     root = prepare_data(cfg, out, args.data, args.synthetic, True, not args.quiet)
@@ -163,12 +177,11 @@ def _eval(args) -> int:
 def _predict(args) -> int:
     from pmtorch.data import prepare_data, split_dataset
     from pmtorch.submission import add_predictions, write_submission
-    from pmtorch.train import DistInfo, init_distributed, run_clip
+    from pmtorch.train import run_clip
 
-    info = init_distributed(args.device)
-    if info.world > 1 and not info.main:
+    info = _single_process(args)
+    if info is None:
         return 0
-    info = DistInfo(device=info.device, message=info.message)
     model, cfg = _model_from(args, info)
     out = Path(args.out)
     root = prepare_data(cfg, out, args.data, args.synthetic, True, not args.quiet)
