@@ -2,6 +2,7 @@
 
     pmtorch train   --config NAME [--set k=v ...] (--data DIR | --synthetic N) --out DIR
                     [--device auto|npu|cuda|cpu] [--resume CKPT] [--json [FILE]] [--quiet]
+                    [--threads N]
     pmtorch eval    [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
                     [--split val] [--json [FILE]]
     pmtorch predict [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
@@ -240,6 +241,9 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument("--out", required=True, help="output directory")
             s.add_argument("--device", default="auto", choices=["auto", "npu", "cuda", "cpu"])
             s.add_argument("--quiet", action="store_true")
+            s.add_argument("--threads", type=int, default=0,
+                           help="CPU threads for torch (0: torch's default; 1 is much faster "
+                                "when the cores are shared with other work)")
 
     t = sub.add_parser("train", help="train (torchrun for data parallelism)")
     common(t)
@@ -265,6 +269,10 @@ def main(argv=None) -> int:
     from pmtorch.device import DeviceError
 
     args = build_parser().parse_args(argv)
+    if getattr(args, "threads", 0) > 0:
+        import torch
+
+        torch.set_num_threads(args.threads)
     try:
         return COMMANDS[args.command](args)
     except (ConfigError, ContractError, LLMWeightsError, CheckpointError, DataError, DeviceError,
