@@ -40,7 +40,7 @@ def _emit(args, obj: dict) -> None:
 
 
 def _config(args, side: dict | None = None):
-    from pmcore.config import apply_overrides, config_from_dict, config_to_dict, load_config
+    from pmcore.config import apply_overrides, config_from_dict, load_config
 
     if args.config is not None or side is None:
         return load_config(args.config or "pangumotion", args.set)

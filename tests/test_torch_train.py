@@ -10,11 +10,9 @@ import numpy as np
 import pytest
 import torch
 import torch.multiprocessing as mp
-import torch.nn.functional as F
 
 from pmcore.config import load_config
-from pmcore.contract import frame
-from pmtorch.loss import best_mode, clip_loss, frame_loss
+from pmtorch.loss import best_mode, frame_loss
 from pmtorch.model import PanguMotion, build_model
 from pmtorch.optim import lr_at_epoch, make_optimizer, param_groups
 from pmtorch.train import ClipRunner, DistInfo, train_step, wrap_model
