@@ -262,7 +262,7 @@ def main_check(args) -> int:
     cfg = load_config(args.config, args.set)
     batch = load_batch(parity_config(cfg), args.data, args.synthetic, args.seed)
     rows = run_check(cfg, batch, seed=args.seed, direction=args.direction, weights=args.weights,
-                     tols=_parse_tols(args.tol))
+                     tols=_parse_tols(args.tol), train=not getattr(args, "forward_only", False))
     print(format_table(rows))
     bad = first_failure(rows)
     if args.json is not None:

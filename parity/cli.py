@@ -6,7 +6,7 @@
     parity convert jax2torch SRC DST        pmjax checkpoint -> pmtorch checkpoint
     parity convert upstream CKPT DST --config NAME [--framework torch|jax]
     parity check --config NAME [--weights FILE] [--data DIR | --synthetic N] [--json FILE]
-                 [--direction torch2jax|jax2torch] [--tol tap=value]
+                 [--direction torch2jax|jax2torch] [--tol tap=value] [--forward-only]
 """
 
 from __future__ import annotations
@@ -60,6 +60,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--direction", choices=("torch2jax", "jax2torch"), default="torch2jax")
     c.add_argument("--tol", action="append", default=[], metavar="tap=value")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--forward-only", action="store_true",
+                   help="compare the forward taps only (skip loss, gradients and the step)")
     return ap
 
 
@@ -102,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         from parity import check
 
         return check.main_check(args)
-    except (SourceError, ConfigError, LLMWeightsError, KeyError, ValueError) as e:
+    except (SourceError, ConfigError, LLMWeightsError, ValueError) as e:
         print(f"parity: error: {e}", file=sys.stderr)
         return 2
 

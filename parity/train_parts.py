@@ -47,20 +47,17 @@ def _torch_part(t, arrays, cfg):
     return float(loss.detach()), grads
 
 
-def _jax_loss_fn(jloss, arrays, cfg):
-    """The twin's own pmjax.loss.clip_loss (falls back to summing frame_loss over the frames
-    pmtorch trains when clip_loss is absent)."""
-    import jax.numpy as jnp
-
-    batch = {k: jnp.asarray(v) for k, v in arrays.items()}
+def _jax_loss_fn(jloss, cfg):
+    """loss(model, batch) with the twin's own pmjax.loss.clip_loss (falls back to summing
+    frame_loss over the frames pmtorch trains when clip_loss is absent)."""
     if hasattr(jloss, "clip_loss"):
-        return lambda model: jloss.clip_loss(model, batch, cfg, train=True)[0]
+        return lambda model, batch: jloss.clip_loss(model, batch, cfg, train=True)[0]
     from pmtorch.loss import frames_trained
 
     frames = frames_trained(cfg)
     run = range(cfg.data.num_frames) if len(frames) > 1 else frames
 
-    def f(model):
+    def f(model, batch):
         memory, total = None, 0.0
         for g in run:
             fr = {k: v[g] for k, v in batch.items()}
@@ -70,17 +67,23 @@ def _jax_loss_fn(jloss, arrays, cfg):
     return f
 
 
+_VG: dict = {}
+
+
 def _jax_part(j, arrays, cfg, jloss):
-    """(loss, {path: grad Variable}, grads State) through one jitted value_and_grad."""
+    """(loss, {path: grad Variable}, grads State) through one jitted value_and_grad, compiled
+    once per config in a process."""
+    import jax.numpy as jnp
     from flax import nnx
 
-    f = _jax_loss_fn(jloss, arrays, cfg)
+    if cfg not in _VG:
+        f = _jax_loss_fn(jloss, cfg)
 
-    @nnx.jit
-    def vg(model):
-        return nnx.value_and_grad(f, argnums=nnx.DiffState(0, nnx.Param))(model)
-
-    loss, grads = vg(j)
+        @nnx.jit
+        def vg(model, batch):
+            return nnx.value_and_grad(f, argnums=nnx.DiffState(0, nnx.Param))(model, batch)
+        _VG[cfg] = vg
+    loss, grads = _VG[cfg](j, {k: jnp.asarray(v) for k, v in arrays.items()})
     flat = {tuple(p): v for p, v in nnx.to_flat_state(grads)}
     return float(loss), flat, grads
 

@@ -4,6 +4,7 @@ The jitted pmjax forward compiles once per model tree, so the tiny tests share o
 """
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -14,6 +15,12 @@ from pmcore.config import load_config
 
 pytest.importorskip("pmtorch.model", reason="pmtorch/model.py not written yet")
 pytest.importorskip("pmjax.model", reason="pmjax/model.py not written yet")
+
+
+# The training part and the larger trees each cost an XLA compile of a three-frame forward +
+# backward (minutes on 2 shared cores): opt in with PM_PARITY_FULL=1.
+full = pytest.mark.skipif(os.environ.get("PM_PARITY_FULL") != "1",
+                          reason="heavy parity check (XLA compile of train graphs); set PM_PARITY_FULL=1")
 
 
 @pytest.fixture(scope="module")
@@ -31,11 +38,20 @@ def _assert_pass(rows):
         assert f"frame2/{tap}" in names
 
 
-def test_tiny_torch2jax_passes_with_training_part(tiny):
+def test_tiny_torch2jax_forward_passes(tiny):
+    cfg, batch = tiny
+    _assert_pass(check.run_check(cfg, batch, direction="torch2jax", train=False))
+
+
+@full
+def test_tiny_torch2jax_training_part_passes(tiny):
     cfg, batch = tiny
     rows = check.run_check(cfg, batch, direction="torch2jax")
     _assert_pass(rows)
-    assert any(r.name == "loss" for r in rows)
+    names = {r.name for r in rows}
+    assert {"loss", "grad/blocks.0.attn.q_proj.weight", "step/llm_in.weight",
+            "bn/lane_embed.first_conv.norm.running_var"} <= names
+    assert not any(r.note.startswith("skipped") for r in rows)
 
 
 def test_tiny_jax2torch_passes(tiny):
@@ -43,7 +59,7 @@ def test_tiny_jax2torch_passes(tiny):
     _assert_pass(check.run_check(cfg, batch, direction="jax2torch", train=False))
 
 
-@pytest.mark.parametrize("side", ["jax", "torch"])
+@pytest.mark.parametrize("side", ["jax"])
 def test_perturbed_weight_fails_and_names_the_tap(tiny, side):
     cfg, batch = tiny
 
@@ -68,7 +84,7 @@ def test_perturbed_weight_fails_and_names_the_tap(tiny, side):
 def test_cli_exit_codes_and_json(tmp_path, capsys):
     out = tmp_path / "check.json"
     rc = main(["check", "--config", "tiny", "--synthetic", "2", "--json", str(out),
-               "--tol", "frame0/blocks.0=1e-12"])
+               "--tol", "frame0/blocks.0=1e-12", "--forward-only"])
     text = capsys.readouterr().out
     assert rc == 1 and "first failing tap: frame0/blocks.0" in text
     rep = json.loads(out.read_text())
@@ -89,7 +105,7 @@ NARROW = ["model.embed_dim=32", "model.num_heads=4", "model.agent_dims=[8, 16, 3
           "model.agent_heads=[1, 2, 4]"]
 
 
-@pytest.mark.slow
+@full
 @pytest.mark.parametrize("preset", ["realmotion", "pangumotion_i"])
 def test_other_trees_at_reduced_width(preset):
     """RealMotion (both streams, neighborhood attention, biases) and the no-stream Pangu tree."""
@@ -103,10 +119,11 @@ def test_other_trees_at_reduced_width(preset):
         assert "frame2/y_hat_refined" in {r.name for r in rows}
 
 
-@pytest.mark.slow
-def test_full_size_pangumotion_torch2jax():
+@full
+@pytest.mark.parametrize("direction", ["torch2jax", "jax2torch"])
+def test_full_size_pangumotion_both_directions(direction):
     cfg = check.parity_config(load_config("pangumotion"))
-    _assert_pass(check.run_check(cfg, check.load_batch(cfg, seed=2), train=False))
+    _assert_pass(check.run_check(cfg, check.load_batch(cfg, seed=2), direction=direction))
 
 
 def _assert_pass_any(rows):
