@@ -75,10 +75,10 @@ def _datasets(args, cfg):
 
 def _trainer(cfg, steps_per_epoch: int):
     from pmjax.model import build_model
-    from pmjax.train import Trainer, init_distributed, make_mesh
-
-    init_distributed()
     import jax
+
+    from pmjax.train import Trainer, make_mesh
+
     mesh = make_mesh() if jax.device_count() > 1 else None
     return Trainer(build_model(cfg, seed=cfg.train.seed), cfg, steps_per_epoch, mesh=mesh)
 
@@ -224,6 +224,9 @@ def main(argv=None) -> int:
     except ConfigError as e:
         print(f"pmjax: {e}", file=sys.stderr)
         return 2
+    if args.cmd != "info":
+        from pmjax.train import init_distributed
+        init_distributed()  # before any JAX computation
     return {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict,
             "info": _cmd_info}[args.cmd](args, cfg)
 

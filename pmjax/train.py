@@ -38,8 +38,11 @@ __all__ = ["Trainer", "make_mesh", "shard_batch", "replicate", "init_distributed
 
 def init_distributed() -> bool:
     """jax.distributed.initialize() when JAX_COORDINATOR_ADDRESS is set; True if multi-host."""
-    if os.environ.get("JAX_COORDINATOR_ADDRESS") and jax.process_count() == 1:
-        jax.distributed.initialize()
+    env = os.environ
+    if env.get("JAX_COORDINATOR_ADDRESS") and not jax.distributed.is_initialized():
+        jax.distributed.initialize(coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
+                                   num_processes=int(env["JAX_NUM_PROCESSES"]),
+                                   process_id=int(env["JAX_PROCESS_ID"]))
     return jax.process_count() > 1
 
 
