@@ -175,14 +175,14 @@ def compiled_shapes(jitted) -> int | None:
     return int(size()) if callable(size) else None
 
 
-def _train(model, cfg, batch: dict, repeat: int) -> dict:
+def _train(model, cfg, batch: dict, repeat: int, prng_impl=None) -> dict:
     """Times pmjax.train.Trainer's jitted step on `batch` (its state is donated, so the trained
     model comes back as "model"): {"median_s", "compile_s", "shapes", "model"}."""
     from .train import Trainer, shard_batch
 
     trainer = Trainer(model, cfg, steps_per_epoch=1)
     arrays = shard_batch(batch, None)
-    key = jax.random.key(0)
+    key = jax.random.key(0, impl=prng_impl)
     t0 = time.perf_counter()
     trainer.state, metrics = trainer.train_step(trainer.state, arrays, key)
     _block(metrics)
@@ -198,9 +198,11 @@ def _train(model, cfg, batch: dict, repeat: int) -> dict:
 
 
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
-              loader_batches: int = 20, quick: bool = False) -> dict:
+              loader_batches: int = 20, quick: bool = False, prng_impl: str | None = None) -> dict:
     """The bench report (see module doc); every timing in one process.
 
+    prng_impl: the dropout key's PRNG ("rbg" compiles the train step about 3x faster on CPU than
+    the default threefry; None: JAX's default, as `pmjax train` uses).
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
     cfg = pb.bench_config(cfg)
@@ -212,7 +214,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     if _use_fast_llm(model, cfg) and cfg.llm.compute_dtype == "bfloat16":
         store_frozen(model.llm, jnp.bfloat16)
     repeat = max(1, steps)
-    train = _train(model, cfg, batch_np, repeat)
+    train = _train(model, cfg, batch_np, repeat, prng_impl)
     model = train["model"]
     one = {k: v[:, :1] for k, v in arrays.items()}
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
@@ -241,6 +243,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "tokens_padded_fraction": pb.tokens_padded_fraction(batch_np),
         "loader_samples_per_s": loader["samples_per_s"],
         "loader_shapes": loader["shapes"],
+        "prng_impl": prng_impl or str(jax.config.jax_default_prng_impl),
         "framework": f"jax {jax.__version__}", "devices": [str(d) for d in jax.devices()],
         "config": cfg.name, "llm_kind": cfg.llm.kind, "compute_dtype": cfg.llm.compute_dtype,
         "pack_tokens": cfg.llm.pack_tokens, "batch": batch, "steps": repeat, "source": source,

@@ -115,13 +115,9 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
 
 
 def _use_fast_llm(model, cfg) -> bool:
-    """With llm.pack_tokens, route the model's LLMStack through packing.fast_llm."""
-    if not (cfg.llm.enabled and cfg.llm.pack_tokens):
-        return False
-    stack = model.llm
-    if not getattr(stack, "handles_pack_tokens", False):
-        stack.forward = lambda x, kv_valid=None, taps=None: fast_llm(stack, x, kv_valid, True, taps)
-    return True
+    """Whether the model's LLMStack runs packing.fast_llm (llm.pack_tokens; pmtorch.llm routes it)."""
+    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
+                getattr(model.llm, "handles_pack_tokens", False))
 
 
 def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:

@@ -22,8 +22,9 @@ BF16_REL = 3e-2
 
 
 # XLA compiles the tiny train step for minutes on 2 busy cores; the run_bench tests use one
-# sub-scene and one block per stage (every module is still there).
-SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_depths=[1,1,1]",
+# sub-scene, one agent level and one block per stage (every module kind is still there).
+SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_dims=[32]",
+         "model.agent_depths=[1]", "model.agent_heads=[4]", "model.agent_kernels=[3]",
          "model.interaction_blocks=1")
 
 
@@ -190,5 +191,6 @@ def test_torch_run_bench_tiny():
 def test_jax_run_bench_tiny():
     from pmjax.bench import run_bench
 
-    r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True)
+    # rbg dropout keys: the train step compiles ~3x faster than with threefry (same shapes)
+    r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True, prng_impl="rbg")
     _check_report(r, compiled=True)
