@@ -1,1 +1,8 @@
-"""parity."""
+"""parity: converters between checkpoints and twins, and the twin parity check.
+
+Modules: sources (lazy tensor readers), hf (HF / Meta LLM checkpoints -> LLM weights file),
+naming (pmtorch key <-> pmjax path table, strict converters), twins (whole-model conversion),
+ckpt (trained checkpoints torch <-> jax), upstream (upstream Lightning checkpoints),
+check + train_parts (`parity check`), cli (`parity` command). The only package importing both
+torch and jax.
+"""
