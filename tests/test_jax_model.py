@@ -5,7 +5,8 @@ import json
 import os
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true")  # compile time
+os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true "
+                                   "--xla_backend_optimization_level=0")  # compile time
 
 import jax
 import jax.numpy as jnp
@@ -256,3 +257,19 @@ def test_dropout_follows_the_key():
     d1, d1b, d2 = (run(state, f, jax.random.key(i)) for i in (1, 1, 2))
     np.testing.assert_array_equal(d1, d1b)
     assert np.abs(np.asarray(d1) - np.asarray(d2)).max() > 1e-4
+
+
+def test_forecaster_keeps_memory_like_the_clip_loop():
+    from pmjax.model import Forecaster
+
+    cfg = load_config("tiny")
+    model = build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 0))
+    batch = random_batch(cfg, B=1, N=8, M=16, seed=9, G=2)
+    want = _run_clip(model, batch)
+    fc = Forecaster(model)
+    got = [fc.step(frame(batch, g)) for g in range(2)]
+    for w, g in zip(want, got):
+        np.testing.assert_allclose(np.asarray(w["y_hat"]), np.asarray(g["y_hat"]), atol=1e-5)
+    fc.reset()
+    again = fc.step(frame(batch, 1))  # without memory: a different answer
+    assert np.abs(np.asarray(again["y_hat"]) - np.asarray(got[1]["y_hat"])).max() > 1e-6
