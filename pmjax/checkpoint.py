@@ -97,7 +97,9 @@ class Checkpointer:
         got = mngr.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(target)))["state"]
         nnx.replace_by_pure_dict(rest, got)
-        trainer.state = nnx.merge_state(frozen, rest)
+        # re-split through the graph: the same state layout as a fresh Trainer, so the
+        # compiled train step is reused
+        _, trainer.state = nnx.split(nnx.merge(trainer.graphdef, nnx.merge_state(frozen, rest)))
         return meta
 
     def close(self) -> None:
