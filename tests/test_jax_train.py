@@ -62,6 +62,7 @@ def trained(synthetic_batches):
     return cfg, trainer, frozen0, ade
 
 
+@pytest.mark.slow
 def test_tiny_learns_synthetic_scenes(trained):
     ade = trained[3]
     assert np.isfinite(ade).all()
@@ -69,6 +70,7 @@ def test_tiny_learns_synthetic_scenes(trained):
     assert np.mean(ade[-2:]) <= 0.5 * np.mean(ade[:2]), ade
 
 
+@pytest.mark.slow
 def test_frozen_block_unchanged_and_not_in_optimizer(trained):
     _, trainer, frozen0, _ = trained
     model, opt = nnx.merge(trainer.graphdef, trainer.state)
@@ -95,6 +97,7 @@ def test_weight_decay_groups_match_upstream(preset, decay, no_decay):
     assert (sizes[True], sizes[False]) == (decay, no_decay)
 
 
+@pytest.mark.slow
 def test_resume_equals_straight_run(synthetic_batches, tmp_path):
     from pmjax.checkpoint import CheckpointError, Checkpointer
 
@@ -170,6 +173,7 @@ SHARDED = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_two_device_step_equals_single_device():
     """Gradients, BatchNorm stats and losses of a 2-device sharded step equal one device's.
     (Parameters after AdamW are not compared at 1e-6: Adam maps ulp-level differences of
