@@ -138,13 +138,14 @@ def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
 
 
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
-              loader_batches: int = 20, quick: bool = False) -> dict:
+              loader_batches: int = 20, quick: bool = False, threads: int | None = None) -> dict:
     """The bench report (see module doc); every timing in one process.
 
+    threads: torch intra-op threads (default: every core of this process's CPU set).
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
     cfg = pb.bench_config(cfg)
-    threads = set_threads()
+    threads = set_threads(threads)
     load0 = os.getloadavg()[0]
     t_start = time.time()
     arrays_batch, dataset, source = select_batch(cfg, batch, data, synthetic)
