@@ -22,16 +22,8 @@ from flax import nnx
 from pmcore import bench as pb
 from pmcore.contract import frame, model_arrays
 
-from .llm import LLMStack
 from .model import build_model
 from .packing import fast_llm, store_frozen
-
-
-class _PackedStack(LLMStack):
-    """LLMStack whose forward is packing.fast_llm (packed), for llm.pack_tokens = true."""
-
-    def __call__(self, x, kv_valid=None, taps=None):
-        return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps)
 
 
 __all__ = ["run_bench", "matmul_gflops", "llm_block_bench", "select_batch", "forward_fns",
@@ -155,13 +147,9 @@ def _plain_llm(stack, x, kv):
 
 
 def _use_fast_llm(model, cfg) -> bool:
-    """With llm.pack_tokens, route the model's LLMStack through packing.fast_llm (a subclass
-    whose __call__ is the packed forward, unless LLMStack handles pack_tokens itself)."""
-    if not (cfg.llm.enabled and cfg.llm.pack_tokens):
-        return False
-    if not getattr(LLMStack, "handles_pack_tokens", False):
-        model.llm.__class__ = _PackedStack
-    return True
+    """Whether the model's LLMStack runs packing.fast_llm (llm.pack_tokens; pmjax.llm routes it)."""
+    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
+                getattr(model.llm, "handles_pack_tokens", False))
 
 
 def _pack_sizes(total):

@@ -65,16 +65,25 @@ class LLMStack(nnx.Module):
 
     Arrays start at zero (unit norms); load real or random values with `load_llm_tensors`.
     `compute_dtype` bfloat16 casts activations and weights for the layers; output is float32.
+    With llm.pack_tokens only the real tokens are computed (pmjax.packing.fast_llm; padded rows
+    come out zero).
     """
+
+    handles_pack_tokens = True  # llm.pack_tokens: the packed forward of pmjax.packing
 
     def __init__(self, cfg: LLMConfig, *, rngs: nnx.Rngs):
         self.layers = nnx.List([DecoderLayer(cfg, rngs=rngs) for _ in cfg.layers])
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_eps)
         self.compute_dtype = cfg.compute_dtype
+        self.pack_tokens = cfg.pack_tokens
         _freeze_all(self)
 
     def __call__(self, x, kv_valid=None, taps: dict | None = None):
         """x (B, S, H), kv_valid (B, S) -> (B, S, H)."""
+        if self.pack_tokens:
+            from pmjax.packing import fast_llm
+
+            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps)
         if self.compute_dtype == "bfloat16":
             return self._bf16(x, kv_valid, taps)
         for j, layer in enumerate(self.layers):
