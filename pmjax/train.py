@@ -205,7 +205,9 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
 
     cfg, t = trainer.cfg, trainer.cfg.train
     log = JsonlLog(Path(out_dir) / "metrics.jsonl")
-    rng = jax.random.key(t.seed)
+    # "rbg" keys: the dropout masks of the train step compile about 3x faster on CPU than with
+    # the default threefry (pmjax bench --prng rbg); the stream is still a pure function of the seed.
+    rng = jax.random.key(t.seed, impl="rbg")
     last_val: dict = {}
     done = False
     for epoch in range(start_epoch, t.epochs):
