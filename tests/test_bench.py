@@ -135,6 +135,7 @@ def test_torch_packed_equals_padded():
 
 
 # ------------------------------------------------------------------ packed vs padded, jax
+@pytest.mark.slow  # XLA compiles
 def test_jax_packed_equals_padded():
     import jax
     import jax.numpy as jnp
@@ -186,6 +187,7 @@ def test_torch_run_bench_tiny():
     assert r["pack_tokens"] and "fast_packed" in r["llm_block"]
 
 
+@pytest.mark.slow  # XLA compiles the train step
 @pytest.mark.skipif(importlib.util.find_spec("pmjax.train") is None,
                     reason="pmjax.train (the jax helper's train step) is not there yet")
 def test_jax_run_bench_tiny():
@@ -196,6 +198,7 @@ def test_jax_run_bench_tiny():
     _check_report(r, compiled=True)
 
 
+@pytest.mark.slow  # XLA compiles
 def test_jax_model_pack_tokens_same_outputs():
     """llm.pack_tokens = true in pmjax.llm.LLMStack: the whole model's outputs are unchanged."""
     import jax.numpy as jnp
