@@ -151,17 +151,27 @@ def _cmd_train(args, cfg) -> int:
     return 0
 
 
-def _cmd_eval(args, cfg) -> int:
-    from pmjax.train import evaluate
-
+def _restored_split(args, cfg):
+    """The (out dir, loader over --split, restored trainer) that eval and predict share, or
+    None when the split holds no scenes (reported)."""
     out = Path(args.out).resolve()
     ds = _datasets(args, cfg)(args.split)
     if len(ds) == 0:
         print(f"pmjax: no {args.split} scenes", file=sys.stderr)
-        return 2
+        return None
     loader = _loader(ds, cfg, False, cfg.eval.batch_size)
     trainer = _trainer(cfg, 1)
     _restore(trainer, args)
+    return out, loader, trainer
+
+
+def _cmd_eval(args, cfg) -> int:
+    from pmjax.train import evaluate
+
+    setup = _restored_split(args, cfg)
+    if setup is None:
+        return 2
+    out, loader, trainer = setup
     metrics = evaluate(trainer, loader, progress=not args.no_progress)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"eval_{args.split}.json").write_text(json.dumps(metrics, indent=1))
@@ -176,14 +186,10 @@ def _cmd_predict(args, cfg) -> int:
 
     from pmjax.submission import to_global, write_submission
 
-    out = Path(args.out).resolve()
-    ds = _datasets(args, cfg)(args.split)
-    if len(ds) == 0:
-        print(f"pmjax: no {args.split} scenes", file=sys.stderr)
+    setup = _restored_split(args, cfg)
+    if setup is None:
         return 2
-    loader = _loader(ds, cfg, False, cfg.eval.batch_size)
-    trainer = _trainer(cfg, 1)
-    _restore(trainer, args)
+    out, loader, trainer = setup
     rows = []
     for batch in tqdm(loader.epoch(0), total=len(loader), disable=args.no_progress):
         pred = jax.device_get(trainer.predict(batch))

@@ -155,17 +155,27 @@ def _train(args) -> int:
                      "plots": plots, "log": str(out / "log.jsonl")})
     return 0
 
-def _eval(args) -> int:
+def _restored_split(args):
+    """What eval and predict share: (info, restored model, cfg, out dir, dataset of --split),
+    or None on the ranks other than 0 under torchrun."""
     from pmtorch.data import prepare_data, split_dataset
-    from pmtorch.train import evaluate
 
     info = _single_process(args)
     if info is None:
-        return 0
+        return None
     model, cfg = _model_from(args, info)
     out = Path(args.out)
     root = prepare_data(cfg, out, args.data, args.synthetic, True, not args.quiet)
-    ds = split_dataset(root, cfg, args.split)
+    return info, model, cfg, out, split_dataset(root, cfg, args.split)
+
+
+def _eval(args) -> int:
+    from pmtorch.train import evaluate
+
+    setup = _restored_split(args)
+    if setup is None:
+        return 0
+    info, model, cfg, out, ds = setup
     metrics = evaluate(model, _loader(ds, cfg, info, False).epoch(0), cfg, info)
     if not args.quiet:
         print(info.message)
@@ -176,17 +186,13 @@ def _eval(args) -> int:
     return 0
 
 def _predict(args) -> int:
-    from pmtorch.data import prepare_data, split_dataset
     from pmtorch.submission import add_predictions, write_submission
     from pmtorch.train import run_clip
 
-    info = _single_process(args)
-    if info is None:
+    setup = _restored_split(args)
+    if setup is None:
         return 0
-    model, cfg = _model_from(args, info)
-    out = Path(args.out)
-    root = prepare_data(cfg, out, args.data, args.synthetic, True, not args.quiet)
-    ds = split_dataset(root, cfg, args.split)
+    info, model, cfg, out, ds = setup
     predictions: dict = {}
     for batch in _loader(ds, cfg, info, False).epoch(0):
         add_predictions(predictions, batch, run_clip(model, batch))
