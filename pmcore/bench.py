@@ -10,6 +10,7 @@ S = N + M tokens, H LLM hidden, I LLM intermediate, Dh head dim.
 
 from __future__ import annotations
 
+import os
 import resource
 import statistics
 import tempfile
@@ -294,6 +295,23 @@ def shapes_over_steps(dataset, cfg, batch: int, steps: int = 200, seed: int = 0)
         (bucket(mmax, data.lane_bucket) // data.lane_bucket)
     return {"steps": done, "shapes": len(seen), "grid": int(grid),
             "seen": sorted((int(a), int(b)) for a, b in seen)}
+
+
+def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
+                 load_start: float, t_start: float) -> dict:
+    """The report keys both twins' benches share: what ran, on which padded shape, under
+    which machine load, and for how long (wall clock since `t_start`)."""
+    meta = {
+        "config": cfg.name, "llm_kind": cfg.llm.kind, "compute_dtype": cfg.llm.compute_dtype,
+        "pack_tokens": cfg.llm.pack_tokens, "batch": batch, "steps": steps, "source": source,
+        "shape_GBNM": list(arrays["x_key_valid"].shape) + [arrays["lane_key_valid"].shape[-1]],
+        "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0],
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
+        "wall_s": time.time() - t_start,
+    }
+    if not cfg.llm.enabled:
+        meta["llm_note"] = "llm.kind = none: no LLM block"
+    return meta
 
 
 def add_bench_arguments(parser) -> None:

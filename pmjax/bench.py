@@ -233,13 +233,6 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "loader_shapes": loader["shapes"],
         "prng_impl": prng_impl or str(jax.config.jax_default_prng_impl),
         "framework": f"jax {jax.__version__}", "devices": [str(d) for d in jax.devices()],
-        "config": cfg.name, "llm_kind": cfg.llm.kind, "compute_dtype": cfg.llm.compute_dtype,
-        "pack_tokens": cfg.llm.pack_tokens, "batch": batch, "steps": repeat, "source": source,
-        "shape_GBNM": list(arrays["x_key_valid"].shape) + [arrays["lane_key_valid"].shape[-1]],
-        "loadavg_1m_start": load0, "loadavg_1m_end": os.getloadavg()[0],
-        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
-        "wall_s": time.time() - t_start,
+        **pb.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
     }
-    if not cfg.llm.enabled:
-        report["llm_note"] = "llm.kind = none: no LLM block"
     return report
