@@ -7,6 +7,8 @@
     parity convert upstream CKPT DST --config NAME [--framework torch|jax]
     parity check --config NAME [--weights FILE] [--data DIR | --synthetic N] [--json FILE]
                  [--direction torch2jax|jax2torch] [--tol tap=value] [--forward-only]
+    parity bench --config NAME --batch B --steps N [--data DIR | --synthetic N] [--json FILE]
+                 [--twins jax,torch] [--llm config|both]    (parity.bench)
 """
 
 from __future__ import annotations
@@ -62,6 +64,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--forward-only", action="store_true",
                    help="compare the forward taps only (skip loss, gradients and the step)")
+    from parity.bench import add_bench_parser
+
+    add_bench_parser(sub)
     return ap
 
 
@@ -101,6 +106,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.cmd == "convert":
             return _convert(args)
+        if args.cmd == "bench":
+            from parity.bench import main_bench
+
+            return main_bench(args)
         from parity import check
 
         return check.main_check(args)

@@ -28,6 +28,9 @@ __all__ = [
     "anchor_samples", "anchor_batch", "wide_samples", "wide_batch", "tokens_padded_fraction",
     "token_counts", "llm_flops", "CycledDataset", "anchor_dataset", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
     "bench_config", "add_bench_arguments", "bench_cli", "shapes_over_steps",
+    "UPSTREAM_TRAIN_SAMPLES_PER_S", "UPSTREAM_MATMUL_GFLOPS_PER_S", "UPSTREAM_TRAIN_PER_MATMUL",
+    "UPSTREAM_INFER_MS", "GOAL_TRAIN_OVER_UPSTREAM", "GOAL_LLM_OVER_MATMUL", "GOAL_LATENCY_RATIO",
+    "GOAL_LOADER_OVER_TRAIN",
 ]
 
 SHARED_SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
@@ -41,6 +44,22 @@ ANCHOR_ORDER = (0, 1, 2, 0, 1, 2, 0, 1)
 BENCH_KEYS = ("train_samples_per_s", "infer_ms_p50", "stream_step_ms_p50", "compile_s",
               "peak_rss_mb", "llm_gflops_per_s", "matmul_gflops_per_s", "tokens_padded_fraction",
               "loader_samples_per_s")
+
+# Upstream anchors (ANCHORS.md, this machine kind): RealMotion_pangu trains at 2.29 samples/s
+# on the anchor batch B = 8 while torch's fp32 2048^3 matmul runs at 201 GFLOP/s; inference at
+# B = 1 (00a0ec58, three frames) takes 219 ms for RealMotion_pangu and 114 ms for RealMotion.
+UPSTREAM_TRAIN_SAMPLES_PER_S = 2.29
+UPSTREAM_MATMUL_GFLOPS_PER_S = 201.0
+UPSTREAM_TRAIN_PER_MATMUL = UPSTREAM_TRAIN_SAMPLES_PER_S / UPSTREAM_MATMUL_GFLOPS_PER_S  # U
+UPSTREAM_INFER_MS = {"pangumotion": 219.0, "realmotion": 114.0}
+# Issue 6 goals: train_samples_per_s / torch fp32 matmul GFLOP/s, as a multiple of U, per twin
+# and LLM compute dtype; the LLM block's share of its framework's matmul rate for its dtype;
+# PanguMotion / RealMotion inference latency (same twin); loader / train step throughput.
+GOAL_TRAIN_OVER_UPSTREAM = {("jax", "float32"): 1.3, ("torch", "float32"): 1.2,
+                            ("torch", "bfloat16"): 3.0}
+GOAL_LLM_OVER_MATMUL = 0.7
+GOAL_LATENCY_RATIO = 1.25
+GOAL_LOADER_OVER_TRAIN = 5.0
 
 
 def bench_config(cfg: Config) -> Config:
@@ -316,6 +335,8 @@ def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
 
 def add_bench_arguments(parser) -> None:
     """The flags of `pmjax bench` and `pmtorch bench` (the same for both twins)."""
+    import argparse
+
     parser.add_argument("--config", default="pangumotion", help="preset name or TOML path")
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
     parser.add_argument("--batch", type=int, default=8, help="train batch size B")
@@ -327,6 +348,8 @@ def add_bench_arguments(parser) -> None:
                    help="preprocessed scenes (index.json); default: the anchor batch of the "
                         "real AV2 samples in ../shared")
     g.add_argument("--synthetic", type=int, default=0, metavar="N", help="N synthetic scenes")
+    # tests: the twins' quick mode (only the model's LLM path, a 512^3 matmul, 2 loader batches)
+    parser.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)
 
 
 def bench_cli(args, run_bench) -> int:
@@ -338,9 +361,10 @@ def bench_cli(args, run_bench) -> int:
     from .config import load_config
 
     cfg = load_config(args.config, args.set)
+    quick = {"quick": True} if getattr(args, "quick", False) else {}
     try:
         report = run_bench(cfg, batch=args.batch, steps=args.steps, data=args.data,
-                           synthetic=args.synthetic)
+                           synthetic=args.synthetic, **quick)
     except FileNotFoundError as e:
         print(f"bench: error: {e} (pass --data DIR or --synthetic N)", file=sys.stderr)
         return 2

@@ -1,0 +1,128 @@
+"""`parity bench` (issue 6): both twins' benches as child processes, merged side by side.
+
+The end-to-end test runs `parity bench` once on a narrow tiny model in quick mode and checks
+the merged report: every pmcore.bench.BENCH_KEYS key present and positive for both twins, and
+every ratio recomputed by hand from the two child reports (no timing assertions)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from parity import bench as parb
+from parity.cli import main
+from pmcore import bench as pb
+from pmcore.config import load_config
+
+# One sub-scene, one agent level, one block per stage: the jax child's XLA compiles stay short.
+SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_dims=[32]",
+         "model.agent_depths=[1]", "model.agent_heads=[4]", "model.agent_kernels=[3]",
+         "model.interaction_blocks=1")
+# compile-time XLA flags and rbg dropout keys (about 3x faster train-step compile), as the
+# pmjax tests use; the children inherit the environment.
+XLA_FAST = "--xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0"
+
+
+@pytest.fixture(scope="module")
+def merged(tmp_path_factory):
+    out = tmp_path_factory.mktemp("pbench") / "bench.json"
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("XLA_FLAGS", XLA_FAST)
+        mp.setenv("JAX_DEFAULT_PRNG_IMPL", "rbg")
+        argv = ["bench", "--config", "tiny", "--batch", "2", "--steps", "1", "--synthetic", "2",
+                "--quick", "--json", str(out)]
+        for s in SMALL:
+            argv += ["--set", s]
+        rc = main(argv)
+    m = json.loads(out.read_text())
+    assert rc == 0, m["errors"]
+    return m
+
+
+@pytest.mark.slow  # two child processes, the jax one compiles a train step
+def test_parity_bench_both_twins(merged):
+    assert list(merged["twins"]) == ["jax", "torch"] and merged["errors"] == {}
+    for twin, r in merged["twins"].items():
+        for k in pb.BENCH_KEYS:
+            assert k in r, (twin, k)
+            if k == "compile_s" and twin == "torch":
+                assert r[k] == 0.0            # eager: nothing compiled
+            else:
+                assert r[k] is not None and r[k] > 0, (twin, k, r[k])
+        # both children timed the same scenes, prepared once by the parent (--data)
+        assert r["source"].startswith("data:") and r["config"] == "tiny" and r["batch"] == 2
+    j, t = merged["twins"]["jax"], merged["twins"]["torch"]
+    assert j["shape_GBNM"] == t["shape_GBNM"]
+    assert j["tokens_padded_fraction"] == t["tokens_padded_fraction"]
+    for k in pb.BENCH_KEYS:
+        want = None if k == "compile_s" else j[k] / t[k]   # torch compile_s is 0
+        assert merged["ratios"][k] == want, k
+    mm = t["matmul_gflops_per_s"]
+    assert merged["torch_matmul_gflops_per_s"] == mm
+    U = 2.29 / 201                                          # ANCHORS.md
+    for twin, r in merged["twins"].items():
+        g = merged["goals"][twin]
+        assert math.isclose(g["train_over_upstream"], r["train_samples_per_s"] / mm / U)
+        assert math.isclose(g["llm_over_matmul"], r["llm_gflops_per_s"] / r["matmul_gflops_per_s"])
+        assert math.isclose(g["loader_over_train"],
+                            r["loader_samples_per_s"] / r["train_samples_per_s"])
+        assert "latency_ratio" not in g                     # no --llm both
+    assert merged["goals"]["jax"]["train_goal"] == 1.3
+    assert merged["goals"]["torch"]["train_goal"] == 1.2
+    for k in ("loadavg_1m_start", "loadavg_1m_end"):
+        assert merged[k] >= 0
+
+
+# ------------------------------------------------------------------ no child processes
+def _report(**kw):
+    r = {k: 1.0 for k in pb.BENCH_KEYS}
+    r.update(compute_dtype="float32", matmul_bf16_gflops_per_s=400.0, **kw)
+    return r
+
+
+def test_twin_ratios_by_hand():
+    r = _report(train_samples_per_s=3.0, llm_gflops_per_s=180.0, matmul_gflops_per_s=240.0,
+                loader_samples_per_s=60.0, infer_ms_p50=150.0, stream_step_ms_p50=50.0)
+    base = _report(infer_ms_p50=100.0, stream_step_ms_p50=40.0)
+    g = parb.twin_ratios("torch", r, 200.0, base)
+    assert math.isclose(g["train_per_torch_matmul"], 3.0 / 200.0)
+    assert math.isclose(g["train_over_upstream"], 3.0 / 200.0 / (2.29 / 201))
+    assert math.isclose(g["llm_over_matmul"], 0.75) and math.isclose(g["llm_over_matmul_dtype"], 0.75)
+    assert math.isclose(g["loader_over_train"], 20.0)
+    assert math.isclose(g["latency_ratio"], 1.5) and math.isclose(g["stream_latency_ratio"], 1.25)
+    assert g["train_goal"] == 1.2 and g["latency_goal"] == 1.25 and g["llm_goal"] == 0.7
+    # bfloat16: the LLM block against the bf16 matmul; torch's train goal is 3x upstream
+    g16 = parb.twin_ratios("torch", dict(r, compute_dtype="bfloat16"), 200.0)
+    assert math.isclose(g16["llm_over_matmul_dtype"], 180.0 / 400.0)
+    assert g16["train_goal"] == 3.0 and "latency_ratio" not in g16
+    assert parb.twin_ratios("jax", dict(r, compute_dtype="bfloat16"), 200.0)["train_goal"] is None
+    # missing figures (no LLM block, no torch run) give None, never a division error
+    none = parb.twin_ratios("jax", _report(llm_gflops_per_s=None), None)
+    assert none["llm_over_matmul"] is None and none["train_over_upstream"] is None
+
+
+def test_counterpart_and_flags():
+    assert parb.counterpart(load_config("pangumotion")) == ("realmotion", [])
+    assert parb.counterpart(load_config("pangumotion_i")) == ("realmotion_i", [])
+    assert parb.counterpart(load_config("tiny")) == (None, ["llm.kind=none"])
+    assert parb.counterpart(load_config("tiny"), "realmotion") == ("realmotion", [])
+    argv = parb.child_argv("jax", "tiny", ["a.b=1"], 2, 3, "/d", True, "/o.json")
+    assert argv[1:4] == ["-m", "pmjax.cli", "bench"] and argv[-1] == "--quick"
+    assert argv[argv.index("--set") + 1] == "a.b=1" and argv[argv.index("--data") + 1] == "/d"
+    with pytest.raises(ValueError, match="--twins"):
+        parb._twins("jax,tf")
+    with pytest.raises(ValueError, match="no LLM block"):
+        parb.run_parity_bench("realmotion", llm="both", twins=[])
+
+
+def test_format_report_lists_every_key():
+    m = {"config": "tiny", "batch": 2, "steps": 1, "source": "anchor", "loadavg_1m_start": 1.0,
+         "loadavg_1m_end": 2.0, "wall_s": 3.0, "errors": {}, "torch_matmul_gflops_per_s": 200.0,
+         "torch_matmul_source": "torch child (same run)",
+         "twins": {"jax": _report(), "torch": _report(compile_s=0.0)}}
+    m["goals"] = {t: parb.twin_ratios(t, r, 200.0) for t, r in m["twins"].items()}
+    text = parb.format_report(m)
+    for k in pb.BENCH_KEYS + ("train_over_upstream", "llm_over_matmul_dtype", "jax/torch"):
+        assert k in text, k
