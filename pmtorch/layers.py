@@ -9,7 +9,42 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["drop_path", "Mlp", "Attention", "Block", "BatchNorm", "set_sync_batchnorm"]
+__all__ = ["dropout", "keep_mask", "drop_path", "Mlp", "Attention", "Block", "BatchNorm", "set_sync_batchnorm"]
+
+
+_KEEP_BITS = 15  # dropout resolution on CPU: p is rounded to a multiple of 2^-15
+
+
+def keep_mask(shape, p: float, device=None) -> torch.Tensor:
+    """Bool mask of `shape`, each entry False with probability p (independently), on CPU from
+    raw generator bits: one 64-bit draw of torch's default generator gives four 16-bit lanes,
+    of which the low 15 bits are compared with round(p * 2^15). Measured about 4x cheaper
+    than `bernoulli_` (one generator call per entry); bernoulli_ masks were a third of a
+    RealMotion train step on CPU. Elsewhere (CUDA, NPU) the device's own bernoulli is used.
+    Reproducible under torch.manual_seed like F.dropout (not the same masks)."""
+    n = 1
+    for d in shape:
+        n *= int(d)
+    if device is not None and torch.device(device).type != "cpu":
+        return torch.empty(shape, device=device).bernoulli_(1.0 - p).bool()
+    # int64 random_() fills [0, 2^63): the top bit of every 4th 16-bit lane is always 0,
+    # so only the low 15 bits of each lane are used.
+    bits = torch.empty((n + 3) // 4, dtype=torch.int64).random_().view(torch.int16)[:n]
+    threshold = round(p * (1 << _KEEP_BITS))
+    return (bits.view(shape) & ((1 << _KEEP_BITS) - 1)) >= threshold
+
+
+def dropout(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
+    """Inverted dropout (F.dropout semantics: zero with probability p, scale 1/(1-p)) with the
+    cheap `keep_mask` on CPU; identity unless training and p > 0."""
+    if not training or p == 0.0:
+        return x
+    if x.device.type != "cpu":
+        return F.dropout(x, p, True)
+    if p >= 1.0:
+        return x * 0.0
+    scale = keep_mask(x.shape, p).to(x.dtype).mul_(1.0 / (1.0 - p))  # no grad: a constant
+    return x * scale
 
 
 def drop_path(x: torch.Tensor, p: float, training: bool) -> torch.Tensor:
@@ -37,9 +72,9 @@ class Mlp(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.fc1(x)
         x = F.gelu(x) if self.act == "gelu" else F.relu(x)
-        x = F.dropout(x, self.drop, self.training)
+        x = dropout(x, self.drop, self.training)
         x = self.fc2(x)
-        return F.dropout(x, self.drop, self.training)
+        return dropout(x, self.drop, self.training)
 
 
 class Attention(nn.Module):
@@ -95,10 +130,10 @@ class Attention(nn.Module):
         probs = torch.softmax(acc, dim=-1).to(q.dtype)              # float32 (or wider)
         if allowed is not None:
             probs = probs * any_key.to(probs.dtype)
-        probs = F.dropout(probs, self.attn_drop, self.training)
+        probs = dropout(probs, self.attn_drop, self.training)
         out = torch.matmul(probs, v)                                # (B, Hq, Sq, Dh)
         out = out.transpose(1, 2).reshape(b, sq, hq * dh)           # (B, Sq, Hq*Dh)
-        return F.dropout(self.out_proj(out), self.proj_drop, self.training)
+        return dropout(self.out_proj(out), self.proj_drop, self.training)
 
 
 class Block(nn.Module):
