@@ -10,7 +10,8 @@ from pathlib import Path
 
 from parity import naming
 
-__all__ = ["jax_skeleton", "torch_to_jax_model", "jax_to_torch_model", "torch_skeleton"]
+__all__ = ["jax_skeleton", "abstract_like", "torch_to_jax_model", "jax_to_torch_model",
+           "torch_skeleton"]
 
 
 def jax_skeleton(cfg):
@@ -20,6 +21,17 @@ def jax_skeleton(cfg):
     from pmjax.model import PanguMotion
 
     return nnx.eval_shape(lambda: PanguMotion(cfg, rngs=nnx.Rngs(0)))
+
+
+def abstract_like(jax_model):
+    """A copy of pmjax `jax_model` with every leaf abstract (jax.ShapeDtypeStruct): the same
+    tree as jax_skeleton(cfg) of its config, without tracing the constructor again (several
+    seconds per model on CPU)."""
+    import jax
+    from flax import nnx
+
+    graphdef, state = nnx.split(jax_model)
+    return nnx.merge(graphdef, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state))
 
 
 def torch_skeleton(cfg):

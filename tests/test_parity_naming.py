@@ -1,6 +1,7 @@
-"""parity.naming: the layer-type table, strict converters, torch -> jax -> torch bit-exact."""
+"""parity.naming: the layer-type table and the strict converters in both directions.
 
-import dataclasses
+The round trips of every preset are in test_parity_presets.py."""
+
 import warnings
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 import torch
 
 from parity import naming, twins
-from pmcore.config import config_to_dict, list_presets, load_config
+from pmcore.config import load_config
 from pmcore.llm_weights import random_llm_weights
 
 pmtorch_model = pytest.importorskip("pmtorch.model", reason="pmtorch/model.py not written yet")
@@ -18,83 +19,13 @@ NARROW_LLM = ["llm.hidden_size=32", "llm.intermediate_size=48", "llm.num_heads=4
               "llm.num_kv_heads=2", "llm.head_dim=8"]
 
 
-def _cfg(preset, narrow=True):
-    cfg = load_config(preset)
-    if narrow and cfg.llm.enabled:
-        cfg = load_config(preset, NARROW_LLM)
-    return cfg
-
-
-def _tree_signature(cfg):
-    """Presets that differ only in data/train settings or LLM source layers share a tree."""
-    d = config_to_dict(cfg)
-    return repr((d["model"], cfg.llm.kind != "none", min(len(cfg.llm.layers), 2), cfg.llm.bias))
-
-
-def _unique_presets():
-    seen, out = {}, []
-    for p in list_presets():
-        sig = _tree_signature(_cfg(p))
-        if sig not in seen:
-            seen[sig] = p
-            out.append(p)
-    return out
-
-
 def _build(cfg, seed):
+    """(pmtorch model, abstract pmjax model of the same tree)."""
     w = random_llm_weights(cfg.llm, seed) if cfg.llm.enabled else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        # the jax side is an abstract skeleton: every leaf is assigned by the converter (an
-        # unassigned one would stay a ShapeDtypeStruct and fail the comparison below)
-        return pmtorch_model.build_model(cfg, llm_tensors=w, seed=seed), twins.jax_skeleton(cfg)
-
-
-def _round_trip(cfg):
-    t1, j = _build(cfg, 1)
-    with torch.no_grad():  # non-trivial BatchNorm statistics and counters
-        for m in t1.modules():
-            if isinstance(m, torch.nn.BatchNorm1d):
-                m.running_mean.normal_()
-                m.running_var.uniform_(0.5, 2)
-                m.num_batches_tracked.fill_(7)
-    only = naming.torch_to_jax(t1, j)
-    t2 = twins.torch_skeleton(cfg)
-    naming.jax_to_torch(j, t2, only)
-    a, b = t1.state_dict(), t2.state_dict()
-    assert set(a) == set(b)
-    bad = [k for k in a if a[k].dtype != b[k].dtype or not torch.equal(a[k], b[k])]
-    assert not bad, f"not bit-exact after torch -> jax -> torch: {bad[:5]}"
-    return t1, j
-
-
-def test_every_preset_has_a_tested_tree():
-    assert set(_unique_presets()) <= set(list_presets())
-    assert {"tiny", "realmotion", "realmotion_i", "llamamotion"} & set(_unique_presets())
-
-
-@pytest.mark.parametrize("preset", _unique_presets())
-def test_round_trip_bit_exact(preset):
-    t, j = _round_trip(_cfg(preset))
-    # hand-checked entries of the table, on real values
-    from flax import nnx
-
-    flat = {tuple(p): v for p, v in nnx.to_flat_state(nnx.state(j))}
-    w = t.hist_embed.embed.weight.detach().numpy()                         # (O, I, K)
-    np.testing.assert_array_equal(np.asarray(flat[("hist_embed", "embed", "kernel")][...]),
-                                  w.transpose(2, 1, 0))                      # (K, I, O)
-    w = t.pos_embed.fc1.weight.detach().numpy()                            # (O, I)
-    np.testing.assert_array_equal(np.asarray(flat[("pos_embed", "fc1", "kernel")][...]), w.T)
-    rm = t.lane_embed.first_conv.norm.running_var.numpy()
-    np.testing.assert_array_equal(np.asarray(flat[("lane_embed", "first_conv", "norm", "var")][...]), rm)
-    np.testing.assert_array_equal(np.asarray(flat[("actor_type_embed",)][...]),
-                                  t.actor_type_embed.detach().numpy())
-    if t.cfg.llm.enabled:
-        assert type(flat[("llm", "layers", 0, "input_layernorm", "scale")]).__name__ == "Frozen"
-
-
-def test_full_size_pangumotion_round_trip():
-    _round_trip(_cfg("pangumotion", narrow=False))
+        t = pmtorch_model.build_model(cfg, llm_tensors=w, seed=seed)
+        return t, twins.abstract_like(pmjax_model.build_model(cfg, llm_tensors=w, seed=seed))
 
 
 def test_key_path_rules():
@@ -117,7 +48,7 @@ def test_key_path_rules():
 
 
 def test_strict_refusals_name_the_key():
-    cfg = _cfg("tiny")
+    cfg = load_config("tiny")
     t, j = _build(cfg, 1)
     sd = t.state_dict()
     extra = dict(sd, **{"decoder.extra.weight": torch.zeros(1)})
@@ -133,10 +64,57 @@ def test_strict_refusals_name_the_key():
     with pytest.raises(naming.NamingError, match="float64"):
         naming.torch_to_jax(t, j, half)
     # a jax tree with a leaf the torch tree lacks
-    other = load_config("tiny", ["model.trajectory_stream=true"] + NARROW_LLM)
+    other = load_config("tiny", ["model.trajectory_stream=true"])
     _, j2 = _build(other, 1)
     with pytest.raises(naming.NamingError, match="traj_embed"):
         naming.torch_to_jax(t, j2)
     with pytest.raises(naming.NamingError, match="traj_embed"):
         naming.jax_to_torch(j2, t)
 
+
+
+def test_jax_to_torch_refusals_name_the_leaf():
+    """A pmjax state with a missing, extra, misshapen, mistyped or wrong-kind leaf is refused
+    on the way to torch, naming the leaf (and nothing is loaded into the torch model)."""
+    import jax.numpy as jnp
+    from flax import nnx
+
+    cfg = load_config("tiny")
+    t, _ = _build(cfg, 1)
+    before = {k: v.clone() for k, v in t.state_dict().items()}
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        j0 = pmjax_model.build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 2), seed=2)
+
+    def fresh():
+        return nnx.clone(j0)
+
+    j = fresh()
+    naming.jax_to_torch(j, t, load=False)  # the unmodified tree converts
+    j.pos_embed.fc2.bias = None                                         # missing leaf
+    with pytest.raises(naming.NamingError, match=r"missing \[\('pos_embed', 'fc2', 'bias'\)\]"):
+        naming.jax_to_torch(j, t)
+    j = fresh()
+    j.decoder.extra = nnx.Param(jnp.zeros(3))                           # extra leaf
+    with pytest.raises(naming.NamingError, match=r"unexpected \[\('decoder', 'extra'\)\]"):
+        naming.jax_to_torch(j, t)
+    j = fresh()
+    j.pos_embed.fc1.kernel.set_value(jnp.zeros((4, 5)))                 # misshapen: (4, D) wanted
+    with pytest.raises(naming.NamingError, match=r"\('pos_embed', 'fc1', 'kernel'\) -> pos_embed\.fc1\.weight"):
+        naming.jax_to_torch(j, t)
+    j = fresh()
+    j.norm.scale.set_value(j.norm.scale.get_value().astype(jnp.bfloat16))  # wrong dtype
+    with pytest.raises(naming.NamingError, match=r"\('norm', 'scale'\).*bfloat16"):
+        naming.jax_to_torch(j, t)
+    j = fresh()
+    j.norm.bias = nnx.BatchStat(j.norm.bias.get_value())                # wrong variable kind
+    with pytest.raises(naming.NamingError, match=r"\('norm', 'bias'\) is a buffer but norm\.bias"):
+        naming.jax_to_torch(j, t)
+    j = fresh()
+    q = j.llm.layers[0].self_attn.q_proj
+    q.kernel = nnx.Param(q.kernel.get_value())                          # a frozen leaf made trainable
+    with pytest.raises(naming.NamingError, match=r"q_proj', 'kernel'\) is a param but .*q_proj\.weight is a torch frozen"):
+        naming.jax_to_torch(j, t)
+    after = t.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
