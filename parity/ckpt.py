@@ -82,8 +82,15 @@ def torch_ckpt_to_jax(src, dst) -> Path:
         st = tstate.get(i)
         for m, tk in (("mu", "exp_avg"), ("nu", "exp_avg_sq")):
             var = opt_flat[moments[(m, e.path)]]
-            a = (st[tk].numpy() if st is not None else np.zeros(var.get_value().shape, np.float32))
-            var.set_value(jnp.asarray(np.ascontiguousarray(naming._forward(a, e.transform))))
+            cur = var.get_value()
+            # no torch state yet (a fresh optimizer): zeros already in the jax layout
+            a = (np.ascontiguousarray(naming._forward(st[tk].numpy(), e.transform))
+                 if st is not None else np.zeros(cur.shape, cur.dtype))
+            if a.shape != tuple(cur.shape) or a.dtype != cur.dtype:
+                raise naming.NamingError(f"{spath}: optimizer {tk} of {name} -> {m}{e.path}: "
+                                         f"expected {tuple(cur.shape)} {cur.dtype}, got "
+                                         f"{a.shape} {a.dtype}")
+            var.set_value(jnp.asarray(a))
         steps.add(int(st["step"]) if st is not None else 0)
     if len(steps) > 1:
         raise naming.NamingError(f"{spath}: parameters have different AdamW steps {sorted(steps)}")

@@ -2,6 +2,7 @@
 into both twins; extra or missing keys are refused by name."""
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -144,3 +145,94 @@ def test_cli_convert_upstream_to_pmtorch_checkpoint(tmp_path):
     bad = _lightning_file(tmp_path, {**sd, "extra_head.weight": torch.zeros(2)})
     assert main(["convert", "upstream", str(bad), str(tmp_path / "x"), "--config",
                  "realmotion_i"]) == 2
+
+
+NARROW_LLM = ["llm.hidden_size=32", "llm.intermediate_size=48", "llm.num_heads=4",
+              "llm.num_kv_heads=2", "llm.head_dim=8"]
+
+
+def _narrow_pangu_sd(seed):
+    """An upstream RealMotion_pangu state dict: the recorded key names and shapes, except the
+    LLM-width tensors (pangu.*, pangu_dim_mapper*) narrowed to pangumotion + NARROW_LLM."""
+    with torch.device("meta"):
+        model = pmtorch_model.PanguMotion(load_config("pangumotion", NARROW_LLM))
+    target = {k: list(v.shape) for k, v in model.state_dict().items()}
+    keys = {k: ((target[upstream.map_key(k)[0]] if k.startswith("pangu") else shape), dtype)
+            for k, (shape, dtype) in _keys("RealMotion_pangu").items()}
+    return _random_sd(keys, seed)
+
+
+def test_cli_convert_upstream_to_pmjax_checkpoint(tmp_path, capsys):
+    """`parity convert upstream --framework jax`: the orbax checkpoint restores into pmjax with
+    the upstream values (q/k/v split, Conv1d squeezed, transposed), the frozen block through the
+    written weights file, whose sha256 is the checkpoint's LLM identity."""
+    pytest.importorskip("pmjax.checkpoint", reason="pmjax/checkpoint.py not written yet")
+    from flax import nnx
+
+    from parity.cli import main
+    from pmcore.config import config_from_dict
+    from pmcore.llm_weights import file_sha256
+    from pmjax.checkpoint import Checkpointer
+    from pmjax.model import build_model
+    from pmjax.train import Trainer
+
+    sd = _narrow_pangu_sd(seed=4)
+    src = _lightning_file(tmp_path, sd)
+    sets = [a for o in NARROW_LLM for a in ("--set", o)]
+    dst = tmp_path / "jax"
+    assert main(["convert", "upstream", str(src), str(dst), "--config", "pangumotion",
+                 "--framework", "jax", *sets]) == 0
+    ck = Checkpointer(dst)
+    meta = ck.read_meta()
+    cfg = config_from_dict(meta["config"], where=str(dst))
+    wfile = tmp_path / "jax.llm.safetensors"
+    assert cfg.llm.weights == str(wfile) and cfg.llm.hidden_size == 32
+    assert meta["llm_identity"] == file_sha256(wfile) and meta["step"] == 0
+    assert meta["pmtorch"]["torch_only"] == {
+        "lane_embed.first_conv.norm.num_batches_tracked": 5,
+        "lane_embed.second_conv.norm.num_batches_tracked": 5}
+    trainer = Trainer(build_model(cfg, seed=9), cfg, steps_per_epoch=1)  # block from wfile
+    ck.restore(trainer)
+    ck.close()
+    got = {tuple(p): np.asarray(v.get_value()) for p, v in nnx.to_flat_state(nnx.state(trainer.model))
+           if not isinstance(v, nnx.RngState)}
+
+    def up(key):
+        return sd[key].numpy()
+
+    want = {  # jax path: upstream tensor, by hand: Linear (O, I) -> (I, O), Conv1d (O, I, K) -> (K, I, O)
+        ("blocks", 1, "attn", "q_proj", "kernel"): up("blocks.1.attn.q_proj.weight").T,
+        ("hist_embed", "levels", 0, "blocks", 0, "attn", "k_proj", "kernel"):
+            up("hist_embed.levels.0.blocks.0.attn.qkv.weight")[32:64].T,
+        ("hist_embed", "levels", 1, "blocks", 0, "attn", "v_proj", "bias"):
+            up("hist_embed.levels.1.blocks.0.attn.qkv.bias")[128:],
+        ("hist_embed", "embed", "kernel"): up("hist_embed.embed.proj.weight").transpose(2, 1, 0),
+        ("hist_embed", "norms", 2, "scale"): up("hist_embed.norm2.weight"),
+        ("lane_embed", "first_conv", "fc1", "kernel"): up("lane_embed.first_conv.0.weight")[..., 0].T,
+        ("lane_embed", "second_conv", "norm", "var"): up("lane_embed.second_conv.1.running_var"),
+        ("decoder", "pi", "fc2", "kernel"): up("decoder.pi.2.weight").T,
+        ("scene_interact", "mln", "reduce", "bias"): up("scene_interact.mln.reduce.0.bias"),
+        ("llm_in", "kernel"): up("pangu_dim_mapper1.weight").T,
+        ("llm_out", "kernel"): up("pangu_dim_mapper2.weight").T,
+        ("llm", "layers", 0, "self_attn", "out_proj", "kernel"): up("pangu.layers.0.self_attn.o_proj.weight").T,
+        ("llm", "layers", 0, "mlp", "up_proj", "kernel"): up("pangu.layers.0.mlp.up_proj.weight").T,
+        ("llm", "layers", 0, "post_attention_layernorm", "scale"):
+            up("pangu.layers.0.post_attention_layernorm.weight"),
+        ("actor_type_embed",): up("actor_type_embed"),
+    }
+    for path, w in want.items():
+        np.testing.assert_array_equal(got[path], w, err_msg=str(path))
+    # every upstream value lands in the pmjax model (BatchNorm counters stay torch-only)
+    n_up = sum(v.numel() for k, v in sd.items() if not k.endswith("num_batches_tracked"))
+    assert sum(a.size for a in got.values()) == n_up
+    # an extra or a missing upstream key is refused by name on the jax path too, before writing
+    for bad_sd, name in (({**sd, "decoder.pi.6.weight": torch.zeros(2)}, r"decoder\.pi\.6\.weight"),
+                         ({k: v for k, v in sd.items() if k != "pangu.layers.0.mlp.gate_proj.weight"},
+                          r"llm\.layers\.0\.mlp\.gate_proj\.weight")):
+        bad_dir = tmp_path / "bad"
+        bad_dir.mkdir(exist_ok=True)
+        capsys.readouterr()
+        assert main(["convert", "upstream", str(_lightning_file(bad_dir, bad_sd)), str(bad_dir / "jax"),
+                     "--config", "pangumotion", "--framework", "jax", *sets]) == 2
+        assert re.search(name, capsys.readouterr().err)
+        assert not (bad_dir / "jax").exists() and not (bad_dir / "jax.llm.safetensors").exists()
