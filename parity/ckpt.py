@@ -115,9 +115,9 @@ def jax_ckpt_to_torch(src, dst) -> Path:
     import torch
     from flax import nnx
 
-    from parity import twins
     from pmcore.config import config_from_dict
     from pmjax.checkpoint import Checkpointer
+    from pmjax.model import PanguMotion
     from pmjax.train import Trainer
     from pmtorch.checkpoint import save_checkpoint
 
@@ -125,7 +125,9 @@ def jax_ckpt_to_torch(src, dst) -> Path:
     meta = ck.read_meta()
     cfg = config_from_dict(meta["config"], where=str(src))
     t, opt = _torch_model(cfg, meta.get("llm_identity", ""))
-    j, _ = twins.torch_to_jax_model(t)  # a concrete pmjax model of the right tree
+    # a concrete pmjax model of the right tree (cheaper than tracing a skeleton): the restore
+    # overwrites all but the frozen block, which neither checkpoint holds
+    j = PanguMotion(cfg, rngs=nnx.Rngs(0))
     j.llm_identity = meta.get("llm_identity", "")
     trainer = Trainer(j, cfg, steps_per_epoch=1)
     ck.restore(trainer)
