@@ -15,7 +15,7 @@ import numpy as np
 from flax import nnx
 
 __all__ = [
-    "Frozen", "split_key", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear", "Conv1d", "conv1d", "layer_norm",
+    "Frozen", "split_key", "keep_mask", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear", "Conv1d", "conv1d", "layer_norm",
     "LayerNorm", "BatchNorm", "Mlp", "Attention", "Block",
 ]
 
@@ -31,11 +31,58 @@ def split_key(key, n: int) -> list:
     return list(jax.random.split(key, n))
 
 
+_GOLDEN = 0x9E3779B9
+
+
+def _fmix32(h):
+    """murmur3's 32-bit finaliser: a bijection of uint32 with full avalanche."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def _key_words(key):
+    """A PRNG key (typed, any impl, or a raw uint32 array) as two uint32 seed words."""
+    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.key_data(key)
+    w = jnp.asarray(key).reshape(-1).astype(jnp.uint32)
+    a = w[0]
+    b = _fmix32(w[-1] + jnp.uint32(_GOLDEN))
+    for i in range(1, w.shape[0] - 1):       # rbg keys carry 4 words: fold them all in
+        a = _fmix32(a ^ w[i])
+    return _fmix32(a), b
+
+
+def keep_mask(key, shape, p: float):
+    """Bool mask of `shape`, each entry False with probability p, a pure function of `key`.
+
+    Counter-based: entry i is kept when fmix32(fmix32(i * golden + a) ^ b) >= round(p 2^32),
+    (a, b) the key's seed words. About 20x cheaper at run time than jax.random.bernoulli on
+    XLA:CPU (whose rng_bit_generator expands to slow serial code: it was a third of a
+    RealMotion train step) and it fuses into its consumer; not a cryptographic stream, but
+    the masks of different keys and of neighbouring entries are independent to the
+    statistics dropout needs (tests/test_jax_dropout.py).
+    """
+    a, b = _key_words(key)
+    n = math.prod(shape)
+    if n >= 2 ** 32:
+        raise ValueError(f"keep_mask: {n} entries do not fit the 32-bit counter (shape {shape})")
+    i = jax.lax.iota(jnp.uint32, n).reshape(shape)
+    h = _fmix32(_fmix32(i * jnp.uint32(_GOLDEN) + a) ^ b)
+    threshold = min(int(round(p * 2.0 ** 32)), 2 ** 32 - 1)
+    return h >= jnp.uint32(threshold)
+
+
 def dropout(x, rate: float, key):
-    """Inverted dropout; identity when key is None or rate == 0."""
+    """Inverted dropout (zero with probability rate, scale 1 / (1 - rate)) with `keep_mask`;
+    identity when key is None or rate == 0."""
     if key is None or rate <= 0.0:
         return x
-    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    if rate >= 1.0:
+        return jnp.zeros_like(x)
+    keep = keep_mask(key, x.shape, rate)
     return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
 
 
@@ -43,7 +90,9 @@ def drop_path(x, rate: float, key):
     """Per-sample stochastic depth on axis 0, scaled by 1 / keep; identity without a key."""
     if key is None or rate <= 0.0:
         return x
-    keep = jax.random.bernoulli(key, 1.0 - rate, (x.shape[0],) + (1,) * (x.ndim - 1))
+    if rate >= 1.0:
+        return jnp.zeros_like(x)
+    keep = keep_mask(key, (x.shape[0],) + (1,) * (x.ndim - 1), rate)
     return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
 
 
@@ -118,8 +167,10 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
 class Conv1d(nnx.Module):
     """1-D convolution on (B, L, C) with nnx.Conv's leaves: kernel (K, I, O), bias (O,).
 
-    Computed as K shifted matmuls (zero padding, stride): the same sums as lax.conv, but its
-    gradient compiles far faster on XLA:CPU. torch Conv1d default init U(+-1/sqrt(I * K)).
+    Stride 1: lax.conv_general_dilated (NWC / WIO). Other strides: im2col, the K shifted
+    slices concatenated to (B, L', K*I) and one matmul with the (K*I, O) kernel; on XLA:CPU
+    this beat both lax.conv and K separate shifted matmuls for the stride-2 downsampling
+    (docs/PERFORMANCE.md, "pmjax step profile"). torch Conv1d default init U(+-1/sqrt(I * K)).
     """
 
     def __init__(self, c_in: int, c_out: int, kernel: int = 3, *, stride: int = 1,
@@ -130,13 +181,18 @@ class Conv1d(nnx.Module):
         self.stride, self.padding, self.kernel_size = stride, padding, kernel
 
     def __call__(self, x):
-        L = x.shape[1]
         K, s, p = self.kernel_size, self.stride, self.padding
-        out_len = (L + 2 * p - K) // s + 1
-        xp = jnp.pad(x, ((0, 0), (p, p), (0, 0)))
         w = self.kernel[...]
-        y = sum(jnp.einsum("nlc,co->nlo", xp[:, k:k + s * (out_len - 1) + 1:s], w[k],
-                           precision=jax.lax.Precision.HIGHEST) for k in range(K))
+        hi = jax.lax.Precision.HIGHEST
+        if s == 1:
+            y = jax.lax.conv_general_dilated(x, w, (1,), [(p, p)], precision=hi,
+                                             dimension_numbers=("NWC", "WIO", "NWC"))
+        else:
+            out_len = (x.shape[1] + 2 * p - K) // s + 1
+            xp = jnp.pad(x, ((0, 0), (p, p), (0, 0)))
+            cols = jnp.concatenate([xp[:, k:k + s * (out_len - 1) + 1:s] for k in range(K)], -1)
+            y = jnp.einsum("nlc,co->nlo", cols, w.reshape(K * w.shape[1], w.shape[2]),
+                           precision=hi)                                  # (B, L', O)
         return y + self.bias[...] if self.bias is not None else y
 
 

@@ -1,0 +1,66 @@
+"""pmjax.layers.keep_mask / dropout / drop_path: the counter-based masks keep dropout's
+statistics (keep rate, independence across entries and keys) and its scaling and gradient."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from pmjax.layers import drop_path, dropout, keep_mask
+
+N = 1 << 20
+
+
+def _sigmas(count, n, prob):
+    return abs(count - n * prob) / np.sqrt(n * prob * (1 - prob))
+
+
+@pytest.mark.parametrize("impl", ["threefry2x32", "rbg"])
+@pytest.mark.parametrize("p", [0.1, 0.2, 0.5])
+def test_keep_rate_and_independence(impl, p):
+    k1, k2 = jax.random.split(jax.random.key(3, impl=impl))
+    a = np.asarray(keep_mask(k1, (N,), p))
+    b = np.asarray(keep_mask(k2, (N,), p))
+    q = 1.0 - p
+    assert _sigmas(a.sum(), N, q) < 5, a.mean()
+    # neighbouring entries and two split keys: joint keep rate (1 - p)^2
+    assert _sigmas((a[1:] & a[:-1]).sum(), N - 1, q * q) < 6
+    assert _sigmas((a & b).sum(), N, q * q) < 6
+    # same key, same mask; a 2-D shape is the flat mask reshaped
+    np.testing.assert_array_equal(a.reshape(1024, 1024), keep_mask(k1, (1024, 1024), p))
+    # stride correlations (rows of a (B, S, D) tensor): entries D apart
+    for d in (2, 32, 128):
+        assert _sigmas((a[d:] & a[:-d]).sum(), N - d, q * q) < 6, d
+
+
+def test_raw_uint32_key_and_edge_rates():
+    raw = jnp.asarray([0, 7], jnp.uint32)
+    m = keep_mask(raw, (4096,), 0.25)
+    assert 0.70 < float(m.mean()) < 0.80
+    assert bool(keep_mask(raw, (4096,), 0.0).all())
+    assert not bool(keep_mask(raw, (4096,), 1.0).any())
+
+
+def test_dropout_scale_and_gradient():
+    key = jax.random.key(0)
+    x = jnp.full((256, 512), 3.0)
+    y = dropout(x, 0.2, key)
+    vals = set(np.unique(np.asarray(y)).round(5).tolist())
+    assert vals <= {0.0, round(3.0 / 0.8, 5)}
+    assert abs(float(y.mean()) - 3.0) < 0.05
+    keep = np.asarray(keep_mask(key, x.shape, 0.2))
+    np.testing.assert_array_equal(np.asarray(y) != 0, keep)
+    g = jax.grad(lambda x: dropout(x, 0.2, key).sum())(x)
+    np.testing.assert_allclose(np.asarray(g), keep / 0.8, rtol=1e-6)
+    assert dropout(x, 0.2, None) is x and dropout(x, 0.0, key) is x
+    assert not bool(dropout(x, 1.0, key).any())
+
+
+def test_drop_path_is_per_sample():
+    x = jnp.ones((4096, 3, 5))
+    y = np.asarray(drop_path(x, 0.3, jax.random.key(1)))
+    per = y.reshape(4096, -1)
+    assert (per.min(1) == per.max(1)).all()           # a whole sample is kept or dropped
+    kept = per[:, 0] > 0
+    assert _sigmas(kept.sum(), 4096, 0.7) < 5
+    np.testing.assert_allclose(per[kept], 1 / 0.7, rtol=1e-6)
