@@ -108,31 +108,36 @@ class Attention(nn.Module):
         b, sq, _ = x.shape
         sk = kv.shape[1]
         hq, hkv, dh = self.num_heads, self.num_kv_heads, self.head_dim
-        q = self.q_proj(x).view(b, sq, hq, dh).transpose(1, 2)      # (B, Hq, Sq, Dh)
+        r = hq // hkv
+        # GQA without repeating K/V: the r query heads of KV head g are stacked along the
+        # query axis, (B, Hkv, r*Sq, Dh), which is (B, Hq, Sq, .) in memory (head g*r + j).
+        q = self.q_proj(x).view(b, sq, hkv, r, dh).permute(0, 2, 3, 1, 4)  # (B, Hkv, r, Sq, Dh)
+        q = q.reshape(b, hkv, r * sq, dh)
         k = self.k_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)    # (B, Hkv, Sk, Dh)
         v = self.v_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)
-        if hkv != hq:
-            k = k.repeat_interleave(hq // hkv, dim=1)                # (B, Hq, Sk, Dh)
-            v = v.repeat_interleave(hq // hkv, dim=1)
-        scores = torch.matmul(q, k.transpose(-1, -2)) * self.scale  # (B, Hq, Sq, Sk)
+        scores = torch.matmul(q, k.transpose(-1, -2)).view(b, hq, sq, sk)  # (B, Hq, Sq, Sk)
+        scores = scores.mul_(self.scale)
         allowed = None
         if kv_valid is not None:
             allowed = kv_valid[:, None, None, :]                    # (B, 1, 1, Sk)
         if mask is not None:
             m = mask[None, None] if mask.ndim == 2 else mask[:, None]  # (B|1, 1, Sq, Sk)
             allowed = m if allowed is None else allowed & m
+        any_key = None
         if allowed is not None:
-            allowed = allowed.expand(b, 1, sq, sk)
-            any_key = allowed.any(-1, keepdim=True)                 # (B, 1, Sq, 1)
-            scores = scores.masked_fill(~allowed, float("-inf"))
-            scores = scores.masked_fill(~any_key, 0.0)              # no NaN in empty rows
+            # one additive bias (B|1, 1, Sq|1, Sk) instead of two masked fills of the scores:
+            # -inf where not allowed, 0 in rows that allow no key (then zeroed below)
+            any_key = allowed.any(-1, keepdim=True)                 # (B|1, 1, Sq|1, 1)
+            bias = torch.zeros(allowed.shape, dtype=scores.dtype, device=scores.device)
+            bias = bias.masked_fill_(~allowed & any_key, float("-inf"))
+            scores = scores.add_(bias)
         acc = scores if scores.dtype == torch.float64 else scores.float()
         probs = torch.softmax(acc, dim=-1).to(q.dtype)              # float32 (or wider)
-        if allowed is not None:
+        if any_key is not None and not bool(any_key.all()):
             probs = probs * any_key.to(probs.dtype)
         probs = dropout(probs, self.attn_drop, self.training)
-        out = torch.matmul(probs, v)                                # (B, Hq, Sq, Dh)
-        out = out.transpose(1, 2).reshape(b, sq, hq * dh)           # (B, Sq, Hq*Dh)
+        out = torch.matmul(probs.view(b, hkv, r * sq, sk), v)        # (B, Hkv, r*Sq, Dh)
+        out = out.view(b, hkv, r, sq, dh).permute(0, 3, 1, 2, 4).reshape(b, sq, hq * dh)
         return dropout(self.out_proj(out), self.proj_drop, self.training)
 
 
