@@ -14,16 +14,14 @@ from pmcore.config import ModelConfig
 from pmcore.masks import neighborhood_mask
 from pmjax.layers import Block, LayerNorm, conv1d, split_key
 
-__all__ = ["AgentEncoder", "AgentLevel", "Downsample", "interpolate_linear", "level_lengths"]
+__all__ = ["AgentEncoder", "AgentLevel", "Downsample", "interpolate_linear", "interpolation_matrix",
+           "fpn_suffix_starts", "level_lengths"]
 
 
-def interpolate_linear(x, length: int):
-    """torch F.interpolate(mode="linear", align_corners=False) along axis 1.
-
-    src = (dst + 0.5) * (L_in / L_out) - 0.5, clamped at >= 0; i0 = floor(src),
-    i1 = min(i0 + 1, L_in - 1), w = src - i0. x (n, L_in, C) -> (n, length, C).
-    """
-    l_in = x.shape[1]
+def interpolation_matrix(l_in: int, length: int) -> np.ndarray:
+    """The (length, l_in) float32 matrix of torch F.interpolate(mode="linear",
+    align_corners=False): src = (dst + 0.5) * (L_in / L_out) - 0.5, clamped at >= 0;
+    i0 = floor(src), i1 = min(i0 + 1, L_in - 1), weights 1 - w and w, w = src - i0."""
     # float32 index arithmetic, as torch's CPU kernel does it
     scale = np.float32(l_in) / np.float32(length)
     src = (np.arange(length, dtype=np.float32) + np.float32(0.5)) * scale - np.float32(0.5)
@@ -31,11 +29,32 @@ def interpolate_linear(x, length: int):
     i0 = np.floor(src).astype(np.int64)
     i1 = np.minimum(i0 + 1, l_in - 1)
     w = (src - i0.astype(np.float32)).astype(np.float32)
-    # as a constant (length, L_in) matrix: a gather's backward (scatter) compiles slowly on CPU
     mat = np.zeros((length, l_in), np.float32)
     np.add.at(mat, (np.arange(length), i0), np.float32(1.0) - w)
     np.add.at(mat, (np.arange(length), i1), w)
+    return mat
+
+
+def interpolate_linear(x, length: int):
+    """torch F.interpolate(mode="linear", align_corners=False) along axis 1.
+    x (n, L_in, C) -> (n, length, C), as a constant matrix (a gather's backward, a scatter,
+    compiles slowly on CPU)."""
+    mat = interpolation_matrix(x.shape[1], length)
     return jnp.einsum("ol,nlc->noc", jnp.asarray(mat), x, precision=jax.lax.Precision.HIGHEST)
+
+
+def fpn_suffix_starts(lengths) -> list[int]:
+    """First step of each level that the FPN's last output step depends on.
+
+    The encoder returns fpn_conv (k3, p1) at the last step only, which reads steps L0-2, L0-1
+    of level 0; level i's steps from a_i read, through the interpolation, level i+1 from
+    a_{i+1} = the first column of the interpolation rows >= a_i that is non-zero.
+    """
+    starts = [max(lengths[0] - 2, 0)]
+    for i in range(1, len(lengths)):
+        rows = interpolation_matrix(lengths[i], lengths[i - 1])[starts[-1]:]
+        starts.append(int(np.flatnonzero(rows.any(0)).min()))
+    return starts
 
 
 def level_lengths(T: int, levels: int) -> list[int]:
@@ -106,7 +125,17 @@ class AgentEncoder(nnx.Module):
         for level, norm, k in zip(self.levels, self.norms, split_key(key, len(self.levels))):
             xo, x = level(x, key=k)
             outs.append(norm(xo))                                # (n, L_i, C_i)
-        lat = [conv(o) for conv, o in zip(self.lateral_convs, outs)]   # (n, L_i, D)
+        # Upstream computes the whole FPN and keeps its last step; only the steps that step
+        # depends on are computed here (the same sums; the full maps were a third of the
+        # encoder's FLOPs). lat[i]: level i's steps a_i .. L_i - 1.
+        starts = fpn_suffix_starts([o.shape[1] for o in outs])
+        lat = []
+        for conv, o, a in zip(self.lateral_convs, outs, starts):
+            lo = max(a - 1, 0)                                   # one step of left context
+            lat.append(conv(o[:, lo:])[:, a - lo:])              # (n, L_i - a_i, D)
         for i in range(len(lat) - 1, 0, -1):
-            lat[i - 1] = lat[i - 1] + interpolate_linear(lat[i], lat[i - 1].shape[1])
+            l_hi, l_lo = outs[i].shape[1], outs[i - 1].shape[1]
+            mat = interpolation_matrix(l_hi, l_lo)[starts[i - 1]:, starts[i]:]
+            lat[i - 1] = lat[i - 1] + jnp.einsum("ol,nlc->noc", jnp.asarray(mat), lat[i],
+                                                 precision=jax.lax.Precision.HIGHEST)
         return self.fpn_conv(lat[0])[:, -1]                      # (n, D)

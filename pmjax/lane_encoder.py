@@ -26,9 +26,20 @@ class PointMlp(nnx.Module):
         self.norm = BatchNorm(hidden, cfg.bn_momentum, cfg.bn_eps)
         self.fc2 = linear(hidden, d_out, init="torch", rngs=rngs)
 
-    def __call__(self, x, train: bool = False):
-        """x (n, P, d_in) -> (n, P, d_out); BatchNorm statistics over all n*P points."""
-        return self.fc2(jax.nn.relu(self.norm(self.fc1(x), train=train)))
+    def __call__(self, x, train: bool = False, shared=None):
+        """x (n, P, d_in) -> (n, P, d_out); BatchNorm statistics over all n*P points.
+
+        shared (n, d_s): per-lane features that upstream broadcasts over P and concatenates
+        before x; fc1's kernel rows are split so that `shared @ W[:d_s]` is computed once per
+        lane instead of once per point (the same sums: a third of the lane encoder's FLOPs).
+        """
+        if shared is None:
+            h = self.fc1(x)
+        else:
+            w, d_s = self.fc1.kernel[...], shared.shape[-1]
+            per_lane = shared @ w[:d_s] + self.fc1.bias[...]                    # (n, hidden)
+            h = x @ w[d_s:] + per_lane[:, None]                                 # (n, P, hidden)
+        return self.fc2(jax.nn.relu(self.norm(h, train=train)))
 
 
 class LaneEncoder(nnx.Module):
@@ -40,6 +51,7 @@ class LaneEncoder(nnx.Module):
 
     def __call__(self, x, train: bool = False):
         h = self.first_conv(x, train=train)                              # (n, P, 256)
-        g = jnp.broadcast_to(jnp.max(h, axis=1, keepdims=True), h.shape)  # (n, P, 256)
-        h = self.second_conv(jnp.concatenate([g, h], axis=-1), train=train)  # (n, P, D)
+        g = jnp.max(h, axis=1)                                           # (n, 256)
+        # upstream: second_conv(concat([broadcast(g), h], -1)), g's rows of fc1 once per lane
+        h = self.second_conv(h, train=train, shared=g)                   # (n, P, D)
         return jnp.max(h, axis=1)                                        # (n, D)
