@@ -116,7 +116,7 @@ class Attention(nn.Module):
         k = self.k_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)    # (B, Hkv, Sk, Dh)
         v = self.v_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)
         scores = torch.matmul(q, k.transpose(-1, -2)).view(b, hq, sq, sk)  # (B, Hq, Sq, Sk)
-        scores = scores.mul_(self.scale)
+        scores = scores * self.scale
         allowed = None
         if kv_valid is not None:
             allowed = kv_valid[:, None, None, :]                    # (B, 1, 1, Sk)
@@ -130,7 +130,7 @@ class Attention(nn.Module):
             any_key = allowed.any(-1, keepdim=True)                 # (B|1, 1, Sq|1, 1)
             bias = torch.zeros(allowed.shape, dtype=scores.dtype, device=scores.device)
             bias = bias.masked_fill_(~allowed & any_key, float("-inf"))
-            scores = scores.add_(bias)
+            scores = scores + bias
         acc = scores if scores.dtype == torch.float64 else scores.float()
         probs = torch.softmax(acc, dim=-1).to(q.dtype)              # float32 (or wider)
         if any_key is not None and not bool(any_key.all()):
