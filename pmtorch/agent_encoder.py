@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from pmcore.config import ModelConfig
@@ -25,13 +26,9 @@ def interpolate_linear(x: torch.Tensor, length: int) -> torch.Tensor:
     i1 = min(i0 + 1, L_in - 1), w = src - i0. Equals F.interpolate(mode="linear",
     align_corners=False, size=length).
     """
-    l_in = x.shape[-1]
-    dst = torch.arange(length, device=x.device, dtype=torch.float32)
-    src = ((dst + 0.5) * (l_in / length) - 0.5).clamp(min=0.0)
-    i0 = src.floor().long().clamp(max=l_in - 1)
-    i1 = (i0 + 1).clamp(max=l_in - 1)
-    w = (src - i0.float()).to(x.dtype)
-    return x[..., i0] * (1 - w) + x[..., i1] * w
+    # torch's fused upsample kernel computes exactly this formula (one pass forward and
+    # backward instead of two gathers, a scatter-add and three elementwise ops)
+    return F.interpolate(x, size=length, mode="linear", align_corners=False)
 
 
 class Downsample(nn.Module):

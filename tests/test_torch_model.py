@@ -121,13 +121,25 @@ def test_interpolate_linear_formula_and_torch(l_in, l_out):
     got = interpolate_linear(x, l_out)
     ref = F.interpolate(x, size=l_out, mode="linear", align_corners=False)
     torch.testing.assert_close(got, ref, rtol=0, atol=1e-6)
-    # the B.2 formula by hand at one output index
-    j = l_out - 2
-    src = max((j + 0.5) * l_in / l_out - 0.5, 0.0)
-    i0 = int(math.floor(src))
-    i1 = min(i0 + 1, l_in - 1)
-    w = src - i0
-    torch.testing.assert_close(got[..., j], x[..., i0] * (1 - w) + x[..., i1] * w, atol=1e-5, rtol=0)
+    # the B.2 formula by hand (numpy, float64) at every output index
+    xn = x.double().numpy()
+    for j in range(l_out):
+        src = max((j + 0.5) * l_in / l_out - 0.5, 0.0)
+        i0 = min(int(math.floor(src)), l_in - 1)
+        i1 = min(i0 + 1, l_in - 1)
+        w = src - i0
+        np.testing.assert_allclose(got[..., j].numpy(), xn[..., i0] * (1 - w) + xn[..., i1] * w,
+                                   atol=1e-5, rtol=0)
+    # gradients flow to the two source samples with weights (1 - w, w)
+    xg = x.clone().requires_grad_(True)
+    interpolate_linear(xg, l_out).sum().backward()
+    ref_g = torch.zeros(l_in, dtype=torch.float64)
+    for j in range(l_out):
+        src = max((j + 0.5) * l_in / l_out - 0.5, 0.0)
+        i0 = min(int(math.floor(src)), l_in - 1)
+        ref_g[i0] += 1 - (src - i0)
+        ref_g[min(i0 + 1, l_in - 1)] += src - i0
+    torch.testing.assert_close(xg.grad[0, 0].double(), ref_g, atol=1e-5, rtol=0)
 
 
 def test_initialisation_follows_upstream():
