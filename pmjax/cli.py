@@ -47,6 +47,12 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--split", default="val" if name == "eval" else "test")
     from pmcore.bench import add_bench_arguments
     add_bench_arguments(sub.add_parser("bench", help="timings (pmjax.bench)"))
+    for s in sub.choices.values():
+        if s.prog.split()[-1] != "info":
+            s.add_argument("--compile-cache", metavar="DIR", default=None,
+                           help="persistent XLA compilation cache folder (default "
+                                "$PMJAX_COMPILE_CACHE; off without either): a re-run "
+                                "loads the compiled train step instead of compiling it")
     return p
 
 
@@ -221,6 +227,9 @@ def main(argv=None) -> int:
     from pmcore.config import ConfigError, load_config
 
     args = _parser().parse_args(argv)
+    if args.cmd != "info":
+        from pmjax.compile_cache import enable_compile_cache
+        enable_compile_cache(args.compile_cache)
     if args.cmd == "bench":
         from pmcore.bench import bench_cli
         from pmjax.bench import run_bench
