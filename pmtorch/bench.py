@@ -128,8 +128,8 @@ def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
     with torch.no_grad():
         def clip():
             memory = None
-            for f in frames:
-                _, memory = model(f, memory)
+            for i, f in enumerate(frames):
+                _, memory = model(f, memory, need_memory=i < len(frames) - 1)
         clip_t = pb.time_calls(clip, repeat)["median_s"]
         _, memory = model(frames[0], None)
         g = min(1, G - 1)

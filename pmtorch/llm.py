@@ -84,11 +84,14 @@ class LLMStack(nn.Module):
 
     handles_pack_tokens = True  # llm.pack_tokens: the packed forward of pmtorch.packing
 
-    def forward(self, x, kv_valid=None, taps=None):
+    def forward(self, x, kv_valid=None, taps=None, query_valid=None):
+        """x (B, S, H), kv_valid (B, S); query_valid (B, S): the tokens whose outputs are
+        read (packed path only: the others come out zero; the padded path computes all)."""
         if self.cfg.pack_tokens:
             from .packing import fast_llm
 
-            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps)
+            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps,
+                            query_valid=query_valid)
         for j, layer in enumerate(self.layers):
             x = layer(x, kv_valid=kv_valid)
             if taps is not None:

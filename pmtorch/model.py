@@ -100,7 +100,10 @@ class PanguMotion(nn.Module):
         return [p for p in self.parameters() if not p.requires_grad]
 
     def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
-                taps: bool = False):
+                taps: bool = False, need_memory: bool = True):
+        """-> (outputs, new memory). need_memory=False (the last frame of a clip): the new
+        memory is None, and with llm.pack_tokens the frozen block's last layer computes only
+        the agent tokens the heads read (lane tokens are keys only)."""
         if train is not None:
             self.train(train)
         dev, dt = self.actor_type_embed.device, self.actor_type_embed.dtype
@@ -170,7 +173,9 @@ class PanguMotion(nn.Module):
             h = self.llm_in(x)
             tap("llm_in", h)
             with llm_autocast(dev, cfg.llm.compute_dtype):
-                h = self.llm(h, kv_valid=key_valid, taps=t if taps else None)
+                wanted = None if need_memory else torch.cat(
+                    [a_valid, torch.zeros_like(f["lane_key_valid"])], dim=1)  # (B, S) agents
+                h = self.llm(h, kv_valid=key_valid, taps=t if taps else None, query_valid=wanted)
             h = h.to(dt)
             tap("llm", h)
             h = self.llm_out(h)
@@ -202,15 +207,17 @@ class PanguMotion(nn.Module):
             y_hat = y_hat + self.stream_loc(x_mode).view_as(y_hat)
             tap("y_hat_refined", y_hat)
 
+        outputs = {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
+        if taps:
+            outputs["taps"] = t
+        if not need_memory:
+            return outputs, None
         new_memory = {
             "x_encoder": x, "x_valid": key_valid, "x_type_mask": type_mask,
             "origin": f["origin"], "theta": f["theta"], "timestamp": f["timestamp"],
             "x_mode": x_mode,
             "glo_y_hat": torch.einsum("bkfi,bji->bkfj", y_hat.detach(), rot),
         }
-        outputs = {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
-        if taps:
-            outputs["taps"] = t
         return outputs, new_memory
 
 

@@ -4,8 +4,9 @@ cast once for bfloat16.
 `fast_llm(stack, x, kv_valid, pack=True)` computes what `LLMStack(x, kv_valid)` computes on the
 real tokens (padded positions of the result are zero when packing):
 - pack=True: the T real tokens of the whole batch are gathered into one (T, H) matrix, so the
-  projections and the MLP (98 % of the FLOPs) run on real tokens only; attention stays within
-  each scene through a segment mask (T, T).
+  projections and the MLP (98 % of the FLOPs) run on real tokens only; attention runs within
+  each scene on the (B, S) grid (q, k, v scattered back, B * S^2 score pairs rather than the
+  T^2 of a segment mask over the packed rows).
 - pack=False: the padded (B, S, H) grid, key-padding masked, for comparison.
 - GQA: q is viewed as (B, Hkv, r, S, Dh) and scored against k (B, Hkv, S, Dh) by einsum;
   K/V are never repeated.
@@ -22,7 +23,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-__all__ = ["pack_plan", "pack", "unpack", "segment_mask", "fast_llm", "cast_weights"]
+__all__ = ["pack_plan", "pack", "unpack", "fast_llm", "cast_weights"]
 
 
 def pack_plan(kv_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -41,11 +42,6 @@ def unpack(y: torch.Tensor, index: torch.Tensor, B: int, S: int) -> torch.Tensor
     """y (T, H) -> (B, S, H) with y at `index` and zeros elsewhere (differentiable)."""
     out = y.new_zeros(B * S, y.shape[-1])
     return out.index_copy(0, index, y).view(B, S, -1)
-
-
-def segment_mask(segment: torch.Tensor) -> torch.Tensor:
-    """(T,) -> (T, T) bool, True where query and key belong to the same scene."""
-    return segment[:, None] == segment[None, :]
 
 
 def cast_weights(stack, dtype: torch.dtype) -> list[dict]:
@@ -80,7 +76,7 @@ def _rms(x: torch.Tensor, w: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def _attention(h, w, cfg, allowed, dtype):
-    """h (B, S, H) normed, allowed (B, 1, 1, S, S) or (B, 1, 1, S, 1)-broadcastable bool."""
+    """Padded grid: h (B, S, H) normed, allowed (B, 1, 1, 1, S) key validity."""
     B, S, _ = h.shape
     Hq, Hkv, Dh = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
     r = Hq // Hkv
@@ -88,25 +84,58 @@ def _attention(h, w, cfg, allowed, dtype):
     q = F.linear(hc, w["q"], w["qb"]).view(B, S, Hkv, r, Dh)                  # (B, S, Hkv, r, Dh)
     k = F.linear(hc, w["k"], w["kb"]).view(B, S, Hkv, Dh)
     v = F.linear(hc, w["v"], w["vb"]).view(B, S, Hkv, Dh)
+    return F.linear(_scene_attention(q, k, v, allowed, dtype), w["o"], w["ob"])
+
+
+def _scene_attention(q, k, v, allowed, dtype):
+    """q (B, S, Hkv, r, Dh), k, v (B, S, Hkv, Dh), allowed (B, 1, 1, 1, S) -> (B, S, Hq*Dh)."""
+    B, S, Hkv, r, Dh = q.shape
     s = torch.einsum("bqgrd,bkgd->bgrqk", q, k).float() * Dh ** -0.5         # (B, Hkv, r, S, S)
     s = s.masked_fill(~allowed, float("-inf"))
     p = torch.softmax(s, dim=-1).nan_to_num(0.0).to(dtype)                  # empty rows -> 0
-    o = torch.einsum("bgrqk,bkgd->bqgrd", p, v).reshape(B, S, Hq * Dh)      # (B, S, Hq*Dh)
-    return F.linear(o, w["o"], w["ob"])
+    return torch.einsum("bgrqk,bkgd->bqgrd", p, v).reshape(B, S, Hkv * r * Dh)
 
 
 def _layer(x, w, cfg, allowed, dtype):
     x = x + _attention(_rms(x, w["in_norm"], cfg.rms_eps), w, cfg, allowed, dtype)
+    return x + _mlp(x, w, cfg, dtype)
+
+
+def _mlp(x, w, cfg, dtype):
     h = _rms(x, w["post_norm"], cfg.rms_eps).to(dtype)
-    return x + F.linear(F.silu(F.linear(h, w["gate"])) * F.linear(h, w["up"]), w["down"])
+    return F.linear(F.silu(F.linear(h, w["gate"])) * F.linear(h, w["up"]), w["down"])
+
+
+def _packed_layer(h, w, cfg, kv_valid, index, q_rows, dtype):
+    """One layer on packed rows: h (T, H) float32 at grid positions `index` (T,) of the
+    (B, S) grid `kv_valid`. Projections and the MLP run on packed rows; attention runs per
+    scene on the (B, S) grid (B * S^2 score pairs instead of T^2 for a (T, T) segment mask).
+    q_rows (Tq,) selects the rows whose outputs are wanted (None: all); keys are all T rows.
+    Returns (Tq, H)."""
+    B, S = kv_valid.shape
+    Hq, Hkv, Dh = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    hn = _rms(h, w["in_norm"], cfg.rms_eps).to(dtype)                         # (T, H)
+    h_q = hn if q_rows is None else hn.index_select(0, q_rows)               # (Tq, H)
+    q_index = index if q_rows is None else index.index_select(0, q_rows)
+    q = unpack(F.linear(h_q, w["q"], w["qb"]), q_index, B, S).view(B, S, Hkv, Hq // Hkv, Dh)
+    k = unpack(F.linear(hn, w["k"], w["kb"]), index, B, S).view(B, S, Hkv, Dh)
+    v = unpack(F.linear(hn, w["v"], w["vb"]), index, B, S).view(B, S, Hkv, Dh)
+    o = _scene_attention(q, k, v, kv_valid[:, None, None, None, :], dtype)    # (B, S, Hq*Dh)
+    o = pack(o, q_index)                                                      # (Tq, Hq*Dh)
+    x = (h if q_rows is None else h.index_select(0, q_rows)) + F.linear(o, w["o"], w["ob"])
+    return x + _mlp(x, w, cfg, dtype)
 
 
 def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_tokens: bool = True,
-             taps: dict | None = None) -> torch.Tensor:
+             taps: dict | None = None, query_valid: torch.Tensor | None = None) -> torch.Tensor:
     """The LLMStack forward on x (B, S, H) float32, kv_valid (B, S) -> (B, S, H) float32.
 
     Equal to `stack(x, kv_valid)` on real tokens (float32: to rounding; bfloat16: as
-    autocast). With pack_tokens the padded positions of the result are zero.
+    autocast). With pack_tokens the padded positions of the result are zero, and
+    query_valid (B, S) bool (a subset of kv_valid) limits the outputs of the last layer to
+    those tokens (every real token is still a key): the rows not wanted come out zero. The
+    model asks for this when a sub-scene's memory is not needed (the last frame of a clip):
+    then only the agent tokens are read.
     """
     cfg = stack.cfg
     dtype = torch.bfloat16 if cfg.compute_dtype == "bfloat16" else torch.float32
@@ -115,16 +144,24 @@ def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_
         kv_valid = torch.ones(B, S, dtype=torch.bool, device=x.device)
     weights = cast_weights(stack, dtype)
     with torch.autocast(x.device.type, enabled=False):
-        if pack_tokens:
-            index, segment = pack_plan(kv_valid)
-            h = pack(x.float(), index)[None]                                  # (1, T, H)
-            allowed = segment_mask(segment)[None, None, None]                 # (1, 1, 1, T, T)
-        else:
+        if not pack_tokens:
             h = x.float()
             allowed = kv_valid[:, None, None, None, :]                        # (B, 1, 1, 1, S)
+            for j, w in enumerate(weights):
+                h = _layer(h, w, cfg, allowed, dtype).float()
+                if taps is not None:
+                    taps[f"llm.layers.{j}"] = h
+            return _rms(h, stack.norm.weight, cfg.rms_eps)
+        index, _ = pack_plan(kv_valid)
+        h = pack(x.float(), index)                                            # (T, H)
+        out_index = index
         for j, w in enumerate(weights):
-            h = _layer(h, w, cfg, allowed, dtype).float()
+            q_rows = None
+            if query_valid is not None and j == len(weights) - 1:
+                q_rows = (query_valid & kv_valid).reshape(-1).index_select(0, index)
+                q_rows = q_rows.nonzero().squeeze(1)                          # (Tq,)
+                out_index = index.index_select(0, q_rows)
+            h = _packed_layer(h, w, cfg, kv_valid, index, q_rows, dtype).float()
             if taps is not None:
-                taps[f"llm.layers.{j}"] = unpack(h[0], index, B, S) if pack_tokens else h
-        h = _rms(h, stack.norm.weight, cfg.rms_eps)
-        return unpack(h[0], index, B, S) if pack_tokens else h
+                taps[f"llm.layers.{j}"] = unpack(h, out_index, B, S)
+        return unpack(_rms(h, stack.norm.weight, cfg.rms_eps), out_index, B, S)

@@ -139,8 +139,9 @@ def run_clip(model, batch: dict, device=None):
     model.eval()
     arrays = _arrays(batch, device or model.actor_type_embed.device)
     memory, out = None, None
-    for g in range(model.cfg.data.num_frames):
-        out, memory = model({k: v[g] for k, v in arrays.items()}, memory)
+    G = model.cfg.data.num_frames
+    for g in range(G):
+        out, memory = model({k: v[g] for k, v in arrays.items()}, memory, need_memory=g < G - 1)
     return {k: v.float().cpu().numpy() for k, v in out.items() if torch.is_tensor(v)}
 
 

@@ -134,6 +134,52 @@ def test_torch_packed_equals_padded():
     assert (y16 - auto)[kv].abs().max().item() < BF16_MAX_ABS          # as autocast does
 
 
+@pytest.mark.parametrize("layers", [[0], [0, 1]])
+def test_torch_packed_query_subset(layers):
+    """query_valid: the last layer computes only the wanted rows (every real token stays a
+    key, earlier layers compute all); wanted rows and their input gradients equal the padded
+    block's, the other rows are zero."""
+    import torch
+
+    from pmtorch.packing import fast_llm
+
+    cfg = _tiny(layers=layers)
+    stack = _torch_stack(cfg)
+    kv = torch.from_numpy(_valid(cfg))
+    g = torch.Generator().manual_seed(2)
+    wanted = kv & (torch.rand(kv.shape, generator=g) < 0.3)
+    assert 0 < int(wanted.sum()) < int(kv.sum())
+    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=g, requires_grad=True)
+    ref = stack(x, kv_valid=kv)
+    sub = fast_llm(stack, x, kv, pack_tokens=True, query_valid=wanted)
+    assert (ref - sub)[wanted].abs().max().item() < 1e-5
+    assert sub[~wanted].abs().max().item() == 0.0
+    r = torch.randn(ref.shape, generator=g) * wanted[..., None]
+    g_ref, = torch.autograd.grad((ref * r).sum(), x)
+    g_sub, = torch.autograd.grad((sub * r).sum(), x)
+    assert (g_ref - g_sub)[kv].abs().max().item() < 1e-5
+    assert g_sub[kv & ~wanted].abs().max().item() > 0       # unwanted tokens act as keys
+
+
+def test_torch_model_need_memory_false_same_heads():
+    """need_memory=False (last frame of a clip) with pack_tokens: same heads, no memory."""
+    import torch
+
+    from pmcore.contract import frame, model_arrays
+    from pmtorch.model import build_model
+
+    cfg = _tiny(["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
+                 "model.agent_drop_path=0.0"], pack_tokens=True)
+    model = build_model(cfg, seed=0).eval()
+    arrays = model_arrays(pb.wide_batch(cfg, 3))
+    with torch.no_grad():
+        full, mem = model(frame(arrays, 0), None)
+        last, none = model(frame(arrays, 0), None, need_memory=False)
+    assert none is None and mem is not None
+    for k in ("y_hat", "pi", "y_hat_others"):
+        torch.testing.assert_close(full[k], last[k], atol=1e-5, rtol=1e-5)
+
+
 # ------------------------------------------------------------------ packed vs padded, jax
 @pytest.mark.slow  # XLA compiles
 def test_jax_packed_equals_padded():
