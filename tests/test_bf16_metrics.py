@@ -11,14 +11,17 @@ would say little. These tests use random matrices of unit gain (std 1 / sqrt(fan
 the block then changes its input by ~100 %, as a real LLM layer does (asserted below).
 
 Tolerance, from the measured spread. Continuous metrics (minADE/minFDE at 1 and 6 modes,
-brier-minFDE6): |bf16 - fp32| <= BF16_METRIC_REL * fp32 value. Measured: pmtorch over 3 model
-seeds (16 scenes, 40 steps) at most 2.8e-4 relative, in this setup 4.5e-4 (minFDE6 5.8e-3 m of
-12.9 m); pmjax 1.8e-4 eager, 2.9e-4 jitted; bf16 moves the predictions by 1-5e-4 relative L2.
-1e-3 is about 2x the largest measured and 600x smaller than what training changes (minADE6
-16.9 m -> 6.4 m). What it can catch: relative noise of 1 % / 3 % / 10 % on the frozen matrices
-changes these metrics by at most 7e-4 / 2.2e-3 / 7.9e-3, and skipping the block's attention
-and MLP by 1.5-2.2e-2, so a bf16 path computing with weights a few percent off, or without
-the block, fails. MR6 (a 2 m threshold on the final
+brier-minFDE6): |bf16 - fp32| <= BF16_METRIC_REL[twin] * fp32 value. Largest relative
+difference over those metrics, measured on this setup with 3 model seeds, plus 16 scenes / 40
+steps (3 seeds) and a narrower tiny (1 seed): pmtorch 0.5-4.5e-4 (7 runs; here 4.5e-4, minFDE6
+5.8e-3 m of 12.9 m), pmjax 0.8-11e-4 (5 runs; here 1.8e-4 eager, 2.9e-4 jitted). pmjax is looser
+because its own bf16 path also rounds the residual stream (2^-9 per element), where torch
+autocast rounds only matmul inputs; its predictions move 4-5e-4 relative L2 against 1-3e-4.
+Tolerances: pmtorch 1e-3 (2.2x its largest), pmjax 3e-3 (2.7x); both far below what training
+changes (minADE6 16.9 m -> 6.4 m: 0.6). What they catch: relative noise of 1 % / 3 % / 10 % on
+the frozen matrices changes these metrics by at most 7e-4 / 2.2e-3 / 7.9e-3, skipping the
+block's attention and MLP by 1.5-2.2e-2, so a bf16 path computing with weights ~2 % (pmtorch) or
+~5 % (pmjax) off, or without the block, fails. MR6 (a 2 m threshold on the final
 point): at most one of the 16 scenes may flip (a millimetre shift flips only a scene whose final
 error lies that close to 2 m); measured: none flipped.
 """
@@ -44,7 +47,7 @@ from pmcore.metrics import forecast_metrics
 from pmcore.preprocess import preprocess
 from pmcore.synthetic import write_synthetic
 
-BF16_METRIC_REL = 1e-3
+BF16_METRIC_REL = {"torch": 1e-3, "jax": 3e-3}
 N_TRAIN, N_VAL = 8, 16
 BASE = ["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
         "model.agent_drop_path=0.0", "train.epochs=12", "train.lr=1e-2", "train.min_lr=1e-3",
@@ -75,12 +78,12 @@ def _metrics(out: dict, batch: dict, cfg) -> dict:
                             batch["target"][-1][:, 0], cfg.eval)
 
 
-def _assert_close(got: dict, ref: dict, what: str):
+def _assert_close(got: dict, ref: dict, twin: str, what: str):
     for k, v in ref.items():
         if k.startswith("MR"):
             assert abs(got[k] - v) <= 1.0 / N_VAL + 1e-12, (what, k, got[k], v)
         else:
-            assert abs(got[k] - v) <= BF16_METRIC_REL * abs(v), (what, k, got[k], v)
+            assert abs(got[k] - v) <= BF16_METRIC_REL[twin] * abs(v), (what, k, got[k], v)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -150,7 +153,7 @@ def test_torch_bf16_metrics_match_fp32(trained):
     for way in ("bfloat16", "bfloat16_packed"):
         d = np.linalg.norm(outs[way]["y_hat"] - outs["float32"]["y_hat"])
         assert d > 1e-6 * np.linalg.norm(outs["float32"]["y_hat"]), way   # bf16 really ran
-        _assert_close(metrics[way], ref, way)
+        _assert_close(metrics[way], ref, "torch", way)
 
 
 @pytest.mark.slow  # pmjax eager forward over three frames, twice
@@ -176,4 +179,4 @@ def test_jax_bf16_metrics_match_fp32(trained):
     for k, v in torch_ref.items():
         assert abs(metrics["float32"][k] - v) <= 1e-5 * max(abs(v), 1.0), (k, metrics["float32"][k], v)
     assert np.linalg.norm(outs["bfloat16"] - outs["float32"]) > 1e-6 * np.linalg.norm(outs["float32"])
-    _assert_close(metrics["bfloat16"], metrics["float32"], "pmjax bfloat16")
+    _assert_close(metrics["bfloat16"], metrics["float32"], "jax", "pmjax bfloat16")
