@@ -270,8 +270,9 @@ def format_report(m: dict) -> str:
     for key, goal, op in rows:
         if not any(key in g for g in m["goals"].values()):
             continue
-        goals = {_fmt(g.get(goal)) for g in m["goals"].values()} if goal else set()
-        gtxt = f"{op} " + "/".join(sorted(goals)) if goals and goals != {"-"} else ""
+        goals = [_fmt(g.get(goal)) for g in m["goals"].values()] if goal else []  # twin order
+        goals = goals[:1] if len(set(goals)) == 1 else goals
+        gtxt = f"{op} " + "/".join(goals) if goals and set(goals) != {"-"} else ""
         lines.append(f"{key:26s}" + "".join(f"{_fmt(g.get(key)):>12s}" for g in m["goals"].values())
                      + f"{gtxt:>12s}")
     for run, err in m["errors"].items():
