@@ -12,6 +12,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from pmcore.config import ModelConfig
+from pmcore.fpn import fpn_suffix_starts, interpolation_matrix
 from pmcore.masks import neighborhood_mask
 
 from .layers import Block
@@ -101,7 +102,17 @@ class AgentEncoder(nn.Module):
             nxt, xo = level(x)
             outs.append(norm(xo).transpose(1, 2))                   # (n, C_i, L_i)
             x = nxt
-        lat = [conv(o) for conv, o in zip(self.lateral_convs, outs)]  # (n, D, L_i)
+        # Upstream computes the whole FPN and keeps its last step; only the steps that step
+        # depends on are computed (the same sums; the full maps were a third of the encoder's
+        # FLOPs). lat[i]: level i's steps a_i .. L_i - 1.
+        lengths = [o.shape[-1] for o in outs]
+        starts = fpn_suffix_starts(lengths)
+        lat = []
+        for conv, o, a in zip(self.lateral_convs, outs, starts):
+            lo = max(a - 1, 0)                                      # one step of left context
+            lat.append(conv(o[:, :, lo:])[:, :, a - lo:])           # (n, D, L_i - a_i)
         for i in range(len(lat) - 1, 0, -1):
-            lat[i - 1] = lat[i - 1] + interpolate_linear(lat[i], lat[i - 1].shape[-1])
+            mat = interpolation_matrix(lengths[i], lengths[i - 1])[starts[i - 1]:, starts[i]:]
+            mat_t = torch.from_numpy(mat.T.copy()).to(lat[i])       # (L_i - a_i, L_i-1 - a_i-1)
+            lat[i - 1] = lat[i - 1] + torch.matmul(lat[i], mat_t)
         return self.fpn_conv(lat[0])[:, :, -1]                      # (n, D)

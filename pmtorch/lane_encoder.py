@@ -26,9 +26,19 @@ class PointMlp(nn.Module):
         self.norm = BatchNorm(hidden, eps=eps, momentum=momentum)
         self.fc2 = nn.Linear(hidden, c_out)
 
-    def forward(self, x):
+    def forward(self, x, shared=None):
+        """x (n, P, I) -> (n, P, O). shared (n, I_s): per-lane features that upstream
+        broadcasts over P and concatenates before x; fc1's weight columns are split so that
+        `shared @ W[:, :I_s]^T` is computed once per lane instead of once per point (the same
+        sums; a third of the lane encoder's FLOPs)."""
         n, p, _ = x.shape
-        h = self.fc1(x).reshape(n * p, -1)                          # (n*P, hidden)
+        if shared is None:
+            h = self.fc1(x)
+        else:
+            d_s, w = shared.shape[-1], self.fc1.weight
+            per_lane = F.linear(shared, w[:, :d_s], self.fc1.bias)   # (n, hidden)
+            h = F.linear(x, w[:, d_s:]) + per_lane[:, None]          # (n, P, hidden)
+        h = h.reshape(n * p, -1)                                    # (n*P, hidden)
         h = F.relu(self.norm(h)).reshape(n, p, -1)                  # (n, P, hidden)
         return self.fc2(h)
 
@@ -44,6 +54,7 @@ class LaneEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = self.first_conv(x)                                      # (n, P, 256)
-        g = h.max(dim=1, keepdim=True).values.expand_as(h)          # (n, P, 256)
-        h = self.second_conv(torch.cat([g, h], dim=-1))             # (n, P, D)
+        g = h.max(dim=1).values                                     # (n, 256)
+        # upstream: second_conv(cat([broadcast(g), h], -1)); g's part of fc1 once per lane
+        h = self.second_conv(h, shared=g)                           # (n, P, D)
         return h.max(dim=1).values                                  # (n, D)

@@ -280,3 +280,66 @@ def test_pack_tokens_same_outputs_and_gradients():
     torch.testing.assert_close(o0["y_hat"], o1["y_hat"], atol=1e-5, rtol=1e-5)
     for k in g0:
         torch.testing.assert_close(g0[k], g1[k], atol=1e-5, rtol=1e-4, msg=k)
+
+
+@pytest.mark.parametrize("l_in,l_out", [(15, 30), (8, 15), (13, 25), (25, 50), (4, 9)])
+def test_interpolation_matrix_equals_interpolate(l_in, l_out):
+    from pmcore.fpn import interpolation_matrix
+
+    x = torch.randn(3, 5, l_in)
+    mat = torch.from_numpy(interpolation_matrix(l_in, l_out))
+    torch.testing.assert_close(x @ mat.T, interpolate_linear(x, l_out), atol=1e-6, rtol=0)
+
+
+def test_fpn_suffix_starts_by_hand():
+    from pmcore.fpn import fpn_suffix_starts
+
+    # 30 -> 15 -> 8: fpn_conv's last step reads 28, 29; rows 28, 29 of 15->30 read 13, 14;
+    # rows 13, 14 of 8->15 read 6, 7 (src 6.7 and 7.23)
+    assert fpn_suffix_starts([30, 15, 8]) == [28, 13, 6]
+    assert fpn_suffix_starts([50, 25, 13]) == [48, 23, 11]
+
+
+def _full_fpn(enc, x):
+    """Upstream's whole top-down FPN over full maps, last step kept (the reference)."""
+    x = enc.embed(x).transpose(1, 2)
+    outs = []
+    for level, norm in zip(enc.levels, enc.norms):
+        nxt, xo = level(x)
+        outs.append(norm(xo).transpose(1, 2))
+        x = nxt
+    lat = [conv(o) for conv, o in zip(enc.lateral_convs, outs)]
+    for i in range(len(lat) - 1, 0, -1):
+        lat[i - 1] = lat[i - 1] + interpolate_linear(lat[i], lat[i - 1].shape[-1])
+    return enc.fpn_conv(lat[0])[:, :, -1]
+
+
+@pytest.mark.parametrize("T", [30, 50])
+def test_agent_encoder_suffix_fpn_equals_full(T):
+    from pmtorch.agent_encoder import AgentEncoder
+
+    cfg = load_config("tiny").model
+    torch.manual_seed(0)
+    enc = AgentEncoder(cfg).eval()
+    x = torch.randn(6, cfg.agent_in_chans, T, requires_grad=True)
+    got = enc(x)
+    ref = _full_fpn(enc, x)
+    torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+    g1, = torch.autograd.grad(got.sum(), x)
+    g2, = torch.autograd.grad(_full_fpn(enc, x).sum(), x)
+    torch.testing.assert_close(g1, g2, atol=1e-5, rtol=1e-5)
+
+
+def test_lane_encoder_shared_rows_equal_concat():
+    from pmtorch.lane_encoder import LaneEncoder
+
+    cfg = load_config("tiny").model
+    torch.manual_seed(1)
+    enc = LaneEncoder(cfg).train()
+    x = torch.randn(7, 20, cfg.lane_in_chans)
+    h = enc.first_conv(x)
+    g = h.max(dim=1, keepdim=True).values.expand_as(h)
+    ref = enc.second_conv(torch.cat([g, h], dim=-1)).max(dim=1).values
+    torch.manual_seed(1)
+    enc2 = LaneEncoder(cfg).train()
+    torch.testing.assert_close(enc2(x), ref, atol=1e-5, rtol=1e-5)
