@@ -8,8 +8,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import optax
+from flax import nnx
 
 from pmcore.contract import frame as frame_of
+from pmcore.contract import model_arrays
 
 __all__ = ["smooth_l1", "best_mode", "frame_loss", "clip_loss"]
 
@@ -47,22 +49,50 @@ def frame_loss(outputs: dict, frame: dict, cfg=None):
     return loss, {"reg_loss": reg, "cls_loss": cls, "others_reg_loss": others}
 
 
-def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None):
+def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: bool | None = None):
     """Sum of frame losses over the G sub-scenes, memory carried (not detached, D.2).
 
     batch: (G, B, ...) arrays. Returns (loss, aux) with aux = {"parts": per-part sums,
     "frames": [frame loss], "outputs": last frame's outputs, "memory": last memory}.
+    scan (default: G >= 3): frames 2..G run as one `lax.scan` body (the same computation;
+    XLA compiles one copy of the with-memory frame instead of G - 1, forward and backward).
+    BatchNorm running statistics are threaded through the scan and written back to `model`.
     """
     G = batch["x_valid"].shape[0]
     keys = [None] * G if key is None else list(jax.random.split(key, G))
-    memory, total, frames = None, 0.0, []
-    parts = {"reg_loss": 0.0, "cls_loss": 0.0, "others_reg_loss": 0.0}
-    outputs = None
-    for g in range(G):
-        f = frame_of(batch, g)
-        outputs, memory = model(f, memory, train=train, key=keys[g])
-        loss, p = frame_loss(outputs, f, cfg)
-        total = total + loss
-        frames.append(loss)
-        parts = {k: parts[k] + p[k] for k in parts}
+    if scan is None:
+        scan = G >= 3
+    f = frame_of(batch, 0)
+    outputs, memory = model(f, None, train=train, key=keys[0])
+    total, p = frame_loss(outputs, f, cfg)
+    frames, parts = [total], dict(p)
+    if G == 1:
+        pass
+    elif not scan:
+        for g in range(1, G):
+            f = frame_of(batch, g)
+            outputs, memory = model(f, memory, train=train, key=keys[g])
+            loss, p = frame_loss(outputs, f, cfg)
+            total = total + loss
+            frames.append(loss)
+            parts = {k: parts[k] + p[k] for k in parts}
+    else:
+        graphdef, stats, rest = nnx.split(model, nnx.BatchStat, ...)
+
+        def body(carry, xs):
+            stats, memory = carry
+            f, k = xs
+            m = nnx.merge(graphdef, stats, rest)
+            out, memory = m(f, memory, train=train, key=k)
+            loss, p = frame_loss(out, f, cfg)
+            return (nnx.state(m, nnx.BatchStat), memory), (loss, p, out)
+
+        xs = ({name: v[1:] for name, v in model_arrays(batch).items()},
+              None if key is None else jnp.stack(keys[1:]))
+        (stats, memory), (losses, p, outs) = jax.lax.scan(body, (stats, memory), xs)
+        nnx.update(model, stats)
+        total = total + losses.sum()
+        frames += [losses[i] for i in range(G - 1)]
+        parts = {k: parts[k] + p[k].sum() for k in parts}
+        outputs = jax.tree.map(lambda v: v[-1], outs)
     return total, {"parts": parts, "frames": frames, "outputs": outputs, "memory": memory}
