@@ -60,8 +60,14 @@ class DecoderLayer(nn.Module):
         self.post_attention_layernorm = RMSNorm(H, cfg.rms_eps)
         self.mlp = SwiGLU(H, cfg.intermediate_size)
 
-    def forward(self, x, kv_valid=None):
-        h = x + self.self_attn(self.input_layernorm(x), kv_valid=kv_valid)
+    def forward(self, x, kv_valid=None, n_query=None):
+        """n_query: only the first n_query tokens are computed as queries (all are keys);
+        returns (B, n_query, H) then."""
+        n = self.input_layernorm(x)
+        if n_query is None:
+            h = x + self.self_attn(n, kv_valid=kv_valid)
+        else:
+            h = x[:, :n_query] + self.self_attn(n[:, :n_query], n, kv_valid=kv_valid)
         return h + self.mlp(self.post_attention_layernorm(h))
 
 
@@ -84,18 +90,25 @@ class LLMStack(nn.Module):
 
     handles_pack_tokens = True  # llm.pack_tokens: the packed forward of pmtorch.packing
 
-    def forward(self, x, kv_valid=None, taps=None, query_valid=None):
-        """x (B, S, H), kv_valid (B, S); query_valid (B, S): the tokens whose outputs are
-        read (packed path only: the others come out zero; the padded path computes all)."""
+    def forward(self, x, kv_valid=None, taps=None, n_query=None):
+        """x (B, S, H), kv_valid (B, S) -> (B, S, H). n_query: only the outputs of the first
+        n_query tokens are read (the agents, when the sub-scene's memory is not needed): the
+        last layer computes those as queries, every token stays a key, rows >= n_query are 0."""
         if self.cfg.pack_tokens:
             from .packing import fast_llm
 
-            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps,
-                            query_valid=query_valid)
+            wanted = None
+            if n_query is not None:
+                wanted = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
+                wanted[:, :n_query] = True
+            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps, query_valid=wanted)
+        S, last = x.shape[1], len(self.layers) - 1
         for j, layer in enumerate(self.layers):
-            x = layer(x, kv_valid=kv_valid)
+            x = layer(x, kv_valid=kv_valid, n_query=n_query if j == last else None)
             if taps is not None:
                 taps[f"llm.layers.{j}"] = x
+        if n_query is not None:
+            x = torch.cat([x, x.new_zeros(x.shape[0], S - n_query, x.shape[2])], 1)
         return self.norm(x)
 
     @torch.no_grad()

@@ -102,8 +102,8 @@ class PanguMotion(nn.Module):
     def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
                 taps: bool = False, need_memory: bool = True):
         """-> (outputs, new memory). need_memory=False (the last frame of a clip): the new
-        memory is None, and with llm.pack_tokens the frozen block's last layer computes only
-        the agent tokens the heads read (lane tokens are keys only)."""
+        memory is None, and the frozen block's last layer computes only the N agent tokens the
+        heads read (lane tokens are keys only)."""
         if train is not None:
             self.train(train)
         dev, dt = self.actor_type_embed.device, self.actor_type_embed.dtype
@@ -173,9 +173,8 @@ class PanguMotion(nn.Module):
             h = self.llm_in(x)
             tap("llm_in", h)
             with llm_autocast(dev, cfg.llm.compute_dtype):
-                wanted = None if need_memory else torch.cat(
-                    [a_valid, torch.zeros_like(f["lane_key_valid"])], dim=1)  # (B, S) agents
-                h = self.llm(h, kv_valid=key_valid, taps=t if taps else None, query_valid=wanted)
+                h = self.llm(h, kv_valid=key_valid, taps=t if taps else None,
+                             n_query=None if need_memory else N)  # last frame: agents only
             h = h.to(dt)
             tap("llm", h)
             h = self.llm_out(h)

@@ -161,15 +161,18 @@ def test_torch_packed_query_subset(layers):
     assert g_sub[kv & ~wanted].abs().max().item() > 0       # unwanted tokens act as keys
 
 
-def test_torch_model_need_memory_false_same_heads():
-    """need_memory=False (last frame of a clip) with pack_tokens: same heads, no memory."""
+@pytest.mark.parametrize("pack", [True, False])
+@pytest.mark.parametrize("layers", [[0], [0, 1]])
+def test_torch_model_need_memory_false_same_heads(pack, layers):
+    """need_memory=False (last frame of a clip: the last LLM layer computes agent tokens
+    only), packed or padded, one or two layers: same heads, no memory."""
     import torch
 
     from pmcore.contract import frame, model_arrays
     from pmtorch.model import build_model
 
     cfg = _tiny(["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
-                 "model.agent_drop_path=0.0"], pack_tokens=True)
+                 "model.agent_drop_path=0.0"], pack_tokens=pack, layers=layers)
     model = build_model(cfg, seed=0).eval()
     arrays = model_arrays(pb.wide_batch(cfg, 3))
     with torch.no_grad():
@@ -178,6 +181,13 @@ def test_torch_model_need_memory_false_same_heads():
     assert none is None and mem is not None
     for k in ("y_hat", "pi", "y_hat_others"):
         torch.testing.assert_close(full[k], last[k], atol=1e-5, rtol=1e-5)
+    # the LLM's lane rows were not computed (zero), its agent rows were
+    with torch.no_grad():
+        _, _ = model(frame(arrays, 0), None)
+        out, _ = model(frame(arrays, 0), None, need_memory=False, taps=True)
+    N = arrays["x_key_valid"].shape[-1]
+    llm = out["taps"]["llm"]
+    assert llm[:, N:].abs().max() == 0 and llm[:, :N].abs().max() > 0
 
 
 # ------------------------------------------------------------------ packed vs padded, jax
