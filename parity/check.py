@@ -126,6 +126,9 @@ def build_pair(cfg, seed: int = 0, direction: str = "torch2jax", weights: str | 
             t = twins.jax_to_torch_model(j, cfg)
         else:
             raise ValueError(f"direction must be torch2jax or jax2torch, got {direction!r}")
+    # The identity string is a static attribute of the NNX graph, hence part of every jit cache
+    # key: one value lets both directions and every preset of the same tree share one compile.
+    j.llm_identity = "parity"
     return t, j
 
 
@@ -256,25 +259,75 @@ def _parse_tols(items) -> dict[str, float]:
     return out
 
 
-def main_check(args) -> int:
-    from pmcore.config import load_config
+# XLA CPU options that cut compile time by about half for these graphs (the cost of a check
+# is mostly compiling the three-frame forward and forward + backward): no fusion emitters, no
+# LLVM optimisation. Applied by `parity check` unless XLA_FLAGS is already set or
+# --xla-defaults is given; numerics stay float32 (the check's rows show the effect, if any).
+FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
+                      "--xla_llvm_disable_expensive_passes=true")
 
-    cfg = load_config(args.config, args.set)
-    batch = load_batch(parity_config(cfg), args.data, args.synthetic, args.seed)
-    rows = run_check(cfg, batch, seed=args.seed, direction=args.direction, weights=args.weights,
-                     tols=_parse_tols(args.tol), train=not getattr(args, "forward_only", False))
-    print(format_table(rows))
+
+def use_fast_compile() -> bool:
+    """Sets XLA_FLAGS to FAST_COMPILE_FLAGS when unset; effective only before JAX's first
+    computation in this process. True when set here."""
+    import os
+
+    if os.environ.get("XLA_FLAGS"):
+        return False
+    os.environ["XLA_FLAGS"] = FAST_COMPILE_FLAGS
+    return True
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=1))
+
+
+def _report(cfg_name: str, direction: str, rows: list[Row], width: str = "full") -> dict:
     bad = first_failure(rows)
+    return {"config": cfg_name, "direction": direction, "width": width, "ok": bad is None,
+            "first_failure": None if bad is None else bad.name,
+            "rows": [dataclasses.asdict(r) for r in rows]}
+
+
+def main_check(args) -> int:
+    """`parity check`: one preset and direction prints the table, several a line per check."""
+    if not getattr(args, "xla_defaults", False):
+        use_fast_compile()
+    from parity import sweep
+
+    names = sweep.resolve_names(["all"] if getattr(args, "all", False) else args.config)
+    directions = ["torch2jax", "jax2torch"] if args.direction == "both" else [args.direction]
+    width = getattr(args, "width", "full")
+    if args.weights is not None and (len(names) > 1 or directions != ["torch2jax"]):
+        raise ValueError("--weights is a pmtorch checkpoint of one preset: give one --config "
+                         "and --direction torch2jax")
+    kw = dict(weights=args.weights, tols=_parse_tols(args.tol), seed=args.seed,
+              train=not getattr(args, "forward_only", False), overrides=args.set,
+              batch_fn=lambda c: load_batch(c, args.data, args.synthetic, args.seed))
+    if len(names) == 1 and len(directions) == 1:
+        s, rows = sweep.check_one(names[0], directions[0], width, **kw)
+        print(format_table(rows))
+        if args.json is not None:
+            _write_json(args.json, _report(names[0], directions[0], rows, width))
+        bad = first_failure(rows)
+        if bad is not None:
+            print(f"FAILED: {s.failed} of {len(rows)} rows; first failing tap: {bad.name} "
+                  f"(max abs {bad.max_abs:.3g}, tol {bad.tol:g})")
+            return 1
+        print(f"ok: {len(rows)} rows within tolerance ({directions[0]})")
+        return 0
+    reports, n_bad = [], 0
+    w = max(len(n) for n in names)
+    for name in names:
+        for d in directions:
+            s, rows = sweep.check_one(name, d, width, **kw)
+            n_bad += not s.ok
+            print(sweep.summary_line(s, w), flush=True)
+            reports.append(_report(name, d, rows, width))
+    n = len(names) * len(directions)
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
-            "config": str(args.config), "direction": args.direction,
-            "ok": bad is None, "first_failure": None if bad is None else bad.name,
-            "rows": [dataclasses.asdict(r) for r in rows]}, indent=1))
-    n_bad = sum(not r.ok for r in rows)
-    if bad is not None:
-        print(f"FAILED: {n_bad} of {len(rows)} rows; first failing tap: {bad.name} "
-              f"(max abs {bad.max_abs:.3g}, tol {bad.tol:g})")
-        return 1
-    print(f"ok: {len(rows)} rows within tolerance ({args.direction})")
-    return 0
+        _write_json(args.json, {"ok": n_bad == 0, "checks": reports})
+    print(f"{'FAILED' if n_bad else 'ok'}: {n - n_bad} of {n} checks within tolerance "
+          f"({width} width)")
+    return 1 if n_bad else 0

@@ -5,8 +5,9 @@
     parity convert torch2jax SRC DST        pmtorch checkpoint -> pmjax checkpoint
     parity convert jax2torch SRC DST        pmjax checkpoint -> pmtorch checkpoint
     parity convert upstream CKPT DST --config NAME [--framework torch|jax]
-    parity check --config NAME [--weights FILE] [--data DIR | --synthetic N] [--json FILE]
-                 [--direction torch2jax|jax2torch] [--tol tap=value] [--forward-only]
+    parity check --config NAME [NAME ...] | --all  [--weights FILE] [--data DIR | --synthetic N]
+                 [--json FILE] [--direction torch2jax|jax2torch|both] [--width full|ci]
+                 [--tol tap=value] [--forward-only]
     parity bench --config NAME --batch B --steps N [--data DIR | --synthetic N] [--json FILE]
                  [--twins jax,torch] [--llm config|both]    (parity.bench)
 """
@@ -51,19 +52,36 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", required=True, help="preset name or TOML file of the target model")
     p.add_argument("--set", action="append", default=[], metavar="section.key=value")
     p.add_argument("--framework", choices=("torch", "jax"), default="torch")
-    c = sub.add_parser("check", help="run both twins on one batch and compare every tap")
-    c.add_argument("--config", required=True)
+    c = sub.add_parser(
+        "check", help="run both twins on one batch and compare every tap",
+        description="Both twins on one three-frame batch: every tap, the outputs, the loss, "
+        "the gradients and one optimizer step compared (DESIGN.md Tolerances). One preset and "
+        "one direction print the table; several print one summary line per check. "
+        "Exit status: 0 all within tolerance, 1 any row failed, 2 bad arguments.")
+    cg = c.add_mutually_exclusive_group(required=True)
+    cg.add_argument("--config", nargs="+", metavar="NAME",
+                    help="preset names or TOML files (commas also split); 'all' = every preset "
+                    "in configs/")
+    cg.add_argument("--all", action="store_true", help="every preset in configs/ (= --config all)")
     c.add_argument("--set", action="append", default=[], metavar="section.key=value")
     c.add_argument("--weights", type=Path, default=None, help="pmtorch checkpoint to start from")
     g = c.add_mutually_exclusive_group()
     g.add_argument("--data", type=Path, default=None, help="preprocessed .npz directory")
     g.add_argument("--synthetic", type=int, default=None, metavar="N", help="N synthetic scenarios")
-    c.add_argument("--json", type=Path, default=None, help="write the table as JSON")
-    c.add_argument("--direction", choices=("torch2jax", "jax2torch"), default="torch2jax")
+    c.add_argument("--json", type=Path, default=None,
+                   help="write the table as JSON (several checks: {ok, checks: [...]})")
+    c.add_argument("--direction", choices=("torch2jax", "jax2torch", "both"), default="torch2jax",
+                   help="which twin is seeded and converted into the other (default torch2jax)")
+    c.add_argument("--width", choices=("full", "ci"), default="full",
+                   help="full: each preset as written; ci: tiny's widths, the preset's tree "
+                   "kept (parity.sweep)")
     c.add_argument("--tol", action="append", default=[], metavar="tap=value")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--forward-only", action="store_true",
                    help="compare the forward taps only (skip loss, gradients and the step)")
+    c.add_argument("--xla-defaults", action="store_true",
+                   help="keep XLA's default compile options (otherwise, with XLA_FLAGS unset, "
+                   "parity.check.FAST_COMPILE_FLAGS: about half the compile time)")
     from parity.bench import add_bench_parser
 
     add_bench_parser(sub)

@@ -5,12 +5,9 @@ with the undetached memory, each with its own loss code (`pmtorch.loss.clip_loss
 `pmjax.loss.clip_loss`). Gradients are mapped to torch keys with parity.naming and compared
 relative to the gradient's norm (floored at GRAD_FLOOR x the global norm). The step is each
 twin's own optimizer (clip, AdamW with weight-decay groups) at the epoch-0 learning rate.
-Parts whose pmjax module does not exist yet come out as rows marked "skipped".
 """
 
 from __future__ import annotations
-
-import importlib
 
 import numpy as np
 
@@ -19,17 +16,6 @@ from parity import naming
 __all__ = ["loss_grads_step", "GRAD_FLOOR"]
 
 GRAD_FLOOR = 1e-3
-
-
-def _skip(Row, name: str, why: str):
-    return Row(name, (), 0.0, 0.0, 0.0, True, note=f"skipped: {why}")
-
-
-def _module(name: str):
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError:
-        return None
 
 
 def _torch_part(t, arrays, cfg):
@@ -47,43 +33,39 @@ def _torch_part(t, arrays, cfg):
     return float(loss.detach()), grads
 
 
-def _jax_loss_fn(jloss, cfg):
-    """loss(model, batch) with the twin's own pmjax.loss.clip_loss (falls back to summing
-    frame_loss over the frames pmtorch trains when clip_loss is absent)."""
-    if hasattr(jloss, "clip_loss"):
-        return lambda model, batch: jloss.clip_loss(model, batch, cfg, train=True)[0]
-    from pmtorch.loss import frames_trained
-
-    frames = frames_trained(cfg)
-    run = range(cfg.data.num_frames) if len(frames) > 1 else frames
-
-    def f(model, batch):
-        memory, total = None, 0.0
-        for g in run:
-            fr = {k: v[g] for k, v in batch.items()}
-            out, memory = model(fr, memory, train=True)
-            total = total + jloss.frame_loss(out, fr, cfg)[0]
-        return total
-    return f
+_VG = None
 
 
-_VG: dict = {}
+def _value_and_grad():
+    """One jitted value_and_grad of pmjax.loss.clip_loss, shared by every check in the process.
 
+    nnx.jit keys its cache on the model graph (structure and static attributes) and the batch
+    shapes, so presets with the same tree (e.g. tiny and pangumotion at the CI width) and both
+    directions reuse one XLA compile. pmjax.loss reads nothing from cfg (every setting comes from
+    the model and the batch), so none is closed over here.
+    """
+    global _VG
+    if _VG is None:
+        from flax import nnx
 
-def _jax_part(j, arrays, cfg, jloss):
-    """(loss, {path: grad Variable}, grads State) through one jitted value_and_grad, compiled
-    once per config in a process."""
-    import jax.numpy as jnp
-    from flax import nnx
+        from pmjax.loss import clip_loss
 
-    if cfg not in _VG:
-        f = _jax_loss_fn(jloss, cfg)
+        def f(model, batch):
+            return clip_loss(model, batch, None, train=True)[0]
 
         @nnx.jit
         def vg(model, batch):
             return nnx.value_and_grad(f, argnums=nnx.DiffState(0, nnx.Param))(model, batch)
-        _VG[cfg] = vg
-    loss, grads = _VG[cfg](j, {k: jnp.asarray(v) for k, v in arrays.items()})
+        _VG = vg
+    return _VG
+
+
+def _jax_part(j, arrays):
+    """(loss, {path: grad Variable}, grads State): frames in train mode, memory carried."""
+    import jax.numpy as jnp
+    from flax import nnx
+
+    loss, grads = _value_and_grad()(j, {k: jnp.asarray(v) for k, v in arrays.items()})
     flat = {tuple(p): v for p, v in nnx.to_flat_state(grads)}
     return float(loss), flat, grads
 
@@ -100,9 +82,7 @@ def _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row):
     import torch
     from flax import nnx
 
-    jopt = _module("pmjax.optim")
-    if jopt is None:
-        return [_skip(Row, "step/*", "pmjax.optim not written yet")]
+    from pmjax import optim as jopt
     from pmtorch.optim import clip_gradients, make_optimizer
 
     # The jax optimizer gets pmtorch's gradients, so that this part tests the optimizers alone:
@@ -140,11 +120,8 @@ def loss_grads_step(t, j, batch, cfg, tols, compare, tol_for, Row) -> list:
     the train-mode clip, step/<key> after one optimizer step."""
     arrays = {k: v for k, v in batch.items()
               if isinstance(v, np.ndarray) and v.dtype.kind not in "USO"}
-    jloss = _module("pmjax.loss")
-    if jloss is None:
-        return [_skip(Row, "loss", "pmjax.loss not written yet")]
     t_loss, t_grads = _torch_part(t, arrays, cfg)
-    j_loss, j_flat, grads_state = _jax_part(j, arrays, cfg, jloss)
+    j_loss, j_flat, grads_state = _jax_part(j, arrays)
     rows = [compare("loss", np.float64(t_loss), np.float64(j_loss), tol_for("loss", "loss", tols),
                     metric="rel")]
     table = naming.key_table(t)
