@@ -11,28 +11,12 @@ import numpy as np
 from flax import nnx
 
 from pmcore.config import ModelConfig
+from pmcore.fpn import fpn_suffix_starts, interpolation_matrix
 from pmcore.masks import neighborhood_mask
 from pmjax.layers import Block, LayerNorm, conv1d, split_key
 
 __all__ = ["AgentEncoder", "AgentLevel", "Downsample", "interpolate_linear", "interpolation_matrix",
            "fpn_suffix_starts", "level_lengths"]
-
-
-def interpolation_matrix(l_in: int, length: int) -> np.ndarray:
-    """The (length, l_in) float32 matrix of torch F.interpolate(mode="linear",
-    align_corners=False): src = (dst + 0.5) * (L_in / L_out) - 0.5, clamped at >= 0;
-    i0 = floor(src), i1 = min(i0 + 1, L_in - 1), weights 1 - w and w, w = src - i0."""
-    # float32 index arithmetic, as torch's CPU kernel does it
-    scale = np.float32(l_in) / np.float32(length)
-    src = (np.arange(length, dtype=np.float32) + np.float32(0.5)) * scale - np.float32(0.5)
-    src = np.maximum(src, np.float32(0.0))
-    i0 = np.floor(src).astype(np.int64)
-    i1 = np.minimum(i0 + 1, l_in - 1)
-    w = (src - i0.astype(np.float32)).astype(np.float32)
-    mat = np.zeros((length, l_in), np.float32)
-    np.add.at(mat, (np.arange(length), i0), np.float32(1.0) - w)
-    np.add.at(mat, (np.arange(length), i1), w)
-    return mat
 
 
 def interpolate_linear(x, length: int):
@@ -41,20 +25,6 @@ def interpolate_linear(x, length: int):
     compiles slowly on CPU)."""
     mat = interpolation_matrix(x.shape[1], length)
     return jnp.einsum("ol,nlc->noc", jnp.asarray(mat), x, precision=jax.lax.Precision.HIGHEST)
-
-
-def fpn_suffix_starts(lengths) -> list[int]:
-    """First step of each level that the FPN's last output step depends on.
-
-    The encoder returns fpn_conv (k3, p1) at the last step only, which reads steps L0-2, L0-1
-    of level 0; level i's steps from a_i read, through the interpolation, level i+1 from
-    a_{i+1} = the first column of the interpolation rows >= a_i that is non-zero.
-    """
-    starts = [max(lengths[0] - 2, 0)]
-    for i in range(1, len(lengths)):
-        rows = interpolation_matrix(lengths[i], lengths[i - 1])[starts[-1]:]
-        starts.append(int(np.flatnonzero(rows.any(0)).min()))
-    return starts
 
 
 def level_lengths(T: int, levels: int) -> list[int]:
