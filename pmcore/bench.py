@@ -25,7 +25,8 @@ from .config import Config, DataConfig, LLMConfig
 
 __all__ = [
     "ANCHOR_IDS", "ANCHOR_ORDER", "SHARED_SAMPLES", "BENCH_KEYS", "time_calls", "peak_rss_mb",
-    "anchor_samples", "anchor_batch", "wide_samples", "wide_batch", "tokens_padded_fraction",
+    "anchor_samples", "anchor_batch", "select_batch", "wide_samples", "wide_batch",
+    "tokens_padded_fraction",
     "token_counts", "llm_flops", "CycledDataset", "anchor_dataset", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
     "bench_config", "add_bench_arguments", "bench_cli", "shapes_over_steps",
     "UPSTREAM_TRAIN_SAMPLES_PER_S", "UPSTREAM_MATMUL_GFLOPS_PER_S", "UPSTREAM_TRAIN_PER_MATMUL",
@@ -250,6 +251,27 @@ def numpy_matmul_gflops(n: int = 2048, repeat: int = 5) -> float:
     return 2.0 * n ** 3 / t / 1e9
 
 
+def select_batch(cfg, batch: int, data=None, synthetic=None) -> tuple[dict, object, str]:
+    """The bench's train batch: (collated batch, dataset for the loader timing, source label).
+
+    data: a folder of preprocessed scenes (index.json), "anchor" (the default: the anchor
+    batch of ANCHORS.md) or "wide" (`wide_batch`: 10 to 80 agents, 40 to 200 lanes, for the
+    padded-vs-packed comparison; the loader is timed on the anchor scenes); synthetic: N
+    synthetic scenes.
+    """
+    if data == "wide":
+        return wide_batch(cfg, batch), anchor_dataset(cfg), "wide"
+    if data and data != "anchor":
+        from pmcore.dataset import SceneDataset
+
+        ds, label = SceneDataset(data, cfg.data), f"data:{data}"
+    elif synthetic:
+        ds, label = synthetic_dataset(cfg, int(synthetic)), f"synthetic:{synthetic}"
+    else:
+        return anchor_batch(cfg, batch), anchor_dataset(cfg), "anchor"
+    return collate([ds[i % len(ds)] for i in range(batch)], cfg.data), ds, label
+
+
 def synthetic_dataset(cfg, num: int, out_dir: str | Path | None = None, seed: int = 0):
     """`num` synthetic AV2 scenes written (pmcore.synthetic), preprocessed, as a SceneDataset.
 
@@ -345,8 +367,9 @@ def add_bench_arguments(parser) -> None:
                         help="write the report to FILE (stdout without FILE)")
     g = parser.add_mutually_exclusive_group()
     g.add_argument("--data", default=None,
-                   help="preprocessed scenes (index.json); default: the anchor batch of the "
-                        "real AV2 samples in ../shared")
+                   help="preprocessed scenes (index.json), or 'wide' (8 scenes of 10-80 agents "
+                        "and 40-200 lanes: padding vs packing); default: the anchor batch of "
+                        "the real AV2 samples in ../shared")
     g.add_argument("--synthetic", type=int, default=0, metavar="N", help="N synthetic scenes")
     # tests: the twins' quick mode (only the model's LLM path, a 512^3 matmul, 2 loader batches)
     parser.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)
@@ -361,10 +384,12 @@ def bench_cli(args, run_bench) -> int:
     from .config import load_config
 
     cfg = load_config(args.config, args.set)
-    quick = {"quick": True} if getattr(args, "quick", False) else {}
+    extra = {"quick": True} if getattr(args, "quick", False) else {}
+    if getattr(args, "threads", 0):
+        extra["threads"] = args.threads
     try:
         report = run_bench(cfg, batch=args.batch, steps=args.steps, data=args.data,
-                           synthetic=args.synthetic, **quick)
+                           synthetic=args.synthetic, **extra)
     except FileNotFoundError as e:
         print(f"bench: error: {e} (pass --data DIR or --synthetic N)", file=sys.stderr)
         return 2

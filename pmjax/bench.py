@@ -26,7 +26,7 @@ from .model import build_model
 from .packing import fast_llm, store_frozen
 
 
-__all__ = ["run_bench", "matmul_gflops", "llm_block_bench", "select_batch", "forward_fns",
+__all__ = ["run_bench", "matmul_gflops", "llm_block_bench", "forward_fns",
            "compiled_shapes"]
 
 
@@ -38,21 +38,6 @@ def matmul_gflops(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> float:
     mm = jax.jit(jnp.matmul)
     t = pb.time_calls(lambda: mm(a, b).block_until_ready(), repeat, warmup=3)["median_s"]
     return 2.0 * n ** 3 / t / 1e9
-
-
-def select_batch(cfg, batch: int, data, synthetic) -> tuple[dict, object, str]:
-    """(collated train batch, dataset for the loader timing, source label)."""
-    from pmcore.batching import collate
-
-    if data and data != "anchor":
-        from pmcore.dataset import SceneDataset
-        ds = SceneDataset(data, cfg.data)
-    elif synthetic:
-        ds = pb.synthetic_dataset(cfg, int(synthetic))
-    else:
-        return pb.anchor_batch(cfg, batch), pb.anchor_dataset(cfg), "anchor"
-    label = f"data:{data}" if data else f"synthetic:{synthetic}"
-    return collate([ds[i % len(ds)] for i in range(batch)], cfg.data), ds, label
 
 
 def forward_fns(model):
@@ -196,7 +181,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     cfg = pb.bench_config(cfg)
     load0 = os.getloadavg()[0]
     t_start = time.time()
-    batch_np, dataset, source = select_batch(cfg, batch, data, synthetic)
+    batch_np, dataset, source = pb.select_batch(cfg, batch, data, synthetic)
     arrays = model_arrays(batch_np)
     model = build_model(cfg, seed=0)
     if _use_fast_llm(model, cfg) and cfg.llm.compute_dtype == "bfloat16":

@@ -12,7 +12,6 @@ torch runs eagerly, so compile_s is 0 (`compile_note` says so).
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import time
 
@@ -27,7 +26,7 @@ from .optim import make_optimizer
 from .packing import fast_llm
 from .train import DistInfo, train_step, wrap_model
 
-__all__ = ["run_bench", "set_threads", "matmul_gflops", "llm_block_bench", "select_batch"]
+__all__ = ["run_bench", "set_threads", "matmul_gflops", "llm_block_bench"]
 
 
 def set_threads(n: int | None = None) -> int:
@@ -45,25 +44,6 @@ def matmul_gflops(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> float
     c = torch.empty(n, n, dtype=dtype)
     t = pb.time_calls(lambda: torch.mm(a, b, out=c), repeat, warmup=3)["median_s"]
     return 2.0 * n ** 3 / t / 1e9
-
-
-def select_batch(cfg, batch: int, data, synthetic) -> tuple[dict, object, str]:
-    """(collated train batch, SceneDataset or None for the loader timing, source label)."""
-    if data and data != "anchor":
-        from pmcore.dataset import SceneDataset
-
-        ds = SceneDataset(data, cfg.data)
-        return _first_batch(ds, cfg, batch), ds, f"data:{data}"
-    if synthetic:
-        ds = pb.synthetic_dataset(cfg, int(synthetic))
-        return _first_batch(ds, cfg, batch), ds, f"synthetic:{synthetic}"
-    return pb.anchor_batch(cfg, batch), pb.anchor_dataset(cfg), "anchor"
-
-
-def _first_batch(ds, cfg, batch: int) -> dict:
-    from pmcore.batching import collate
-
-    return collate([ds[i % len(ds)] for i in range(batch)], cfg.data)
 
 
 def _llm_input(cfg, frame_arrays: dict, seed: int = 0):
@@ -148,7 +128,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     threads = set_threads(threads)
     load0 = os.getloadavg()[0]
     t_start = time.time()
-    arrays_batch, dataset, source = select_batch(cfg, batch, data, synthetic)
+    arrays_batch, dataset, source = pb.select_batch(cfg, batch, data, synthetic)
     arrays = model_arrays(arrays_batch)
     model = build_model(cfg, seed=0)
     fast = _use_fast_llm(model, cfg)

@@ -263,7 +263,10 @@ def build_parser() -> argparse.ArgumentParser:
     common(sub.add_parser("info", help="parameter counts per top-level module"), data=False)
     from pmcore.bench import add_bench_arguments
 
-    add_bench_arguments(sub.add_parser("bench", help="throughput, latency, LLM block rate"))
+    b = sub.add_parser("bench", help="throughput, latency, LLM block rate")
+    add_bench_arguments(b)
+    b.add_argument("--threads", type=int, default=0,
+                   help="torch intra-op threads (0: every core of this process's CPU set)")
     return p
 
 def main(argv=None) -> int:
