@@ -112,11 +112,10 @@ class Attention(nn.Module):
         # GQA without repeating K/V: the r query heads of KV head g are stacked along the
         # query axis, (B, Hkv, r*Sq, Dh), which is (B, Hq, Sq, .) in memory (head g*r + j).
         q = self.q_proj(x).view(b, sq, hkv, r, dh).permute(0, 2, 3, 1, 4)  # (B, Hkv, r, Sq, Dh)
-        q = q.reshape(b, hkv, r * sq, dh)
+        q = q.reshape(b, hkv, r * sq, dh) * self.scale              # scaled before the scores
         k = self.k_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)    # (B, Hkv, Sk, Dh)
         v = self.v_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)
         scores = torch.matmul(q, k.transpose(-1, -2)).view(b, hq, sq, sk)  # (B, Hq, Sq, Sk)
-        scores = scores * self.scale
         allowed = None
         if kv_valid is not None:
             allowed = kv_valid[:, None, None, :]                    # (B, 1, 1, Sk)

@@ -50,8 +50,10 @@ def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
 def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
     groups = [{k: v for k, v in g.items() if k != "names"}
               for g in param_groups(model, cfg.weight_decay)]
+    # the multi-tensor kernels (torch picks them itself on CUDA; on CPU it must be asked)
+    on_cpu = all(p.device.type == "cpu" for g in groups for p in g["params"])
     return torch.optim.AdamW(groups, lr=lr_at_epoch(cfg, 0), betas=tuple(cfg.betas),
-                             eps=cfg.eps)
+                             eps=cfg.eps, foreach=True if on_cpu else None)
 
 
 def set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
