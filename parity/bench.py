@@ -286,13 +286,7 @@ def main_bench(args) -> int:
                               args.synthetic, _twins(args.twins), args.llm, args.baseline,
                               getattr(args, "quick", False), args.timeout)
     print(format_report(merged))
-    if args.json is not None:
-        text = json.dumps(merged, indent=1, default=str)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.json).write_text(text + "\n")
+    pb.write_json_report(merged, args.json)
     for err in merged["errors"].values():
         print(err, file=sys.stderr)
     return 1 if merged["errors"] else 0

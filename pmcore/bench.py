@@ -28,7 +28,7 @@ __all__ = [
     "anchor_samples", "anchor_batch", "select_batch", "wide_samples", "wide_batch",
     "tokens_padded_fraction",
     "token_counts", "llm_flops", "CycledDataset", "anchor_dataset", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
-    "bench_config", "add_bench_arguments", "bench_cli", "shapes_over_steps",
+    "bench_config", "add_bench_arguments", "bench_cli", "write_json_report", "shapes_over_steps",
     "UPSTREAM_TRAIN_SAMPLES_PER_S", "UPSTREAM_MATMUL_GFLOPS_PER_S", "UPSTREAM_TRAIN_PER_MATMUL",
     "UPSTREAM_INFER_MS", "GOAL_TRAIN_OVER_UPSTREAM", "GOAL_LLM_OVER_MATMUL", "GOAL_LATENCY_RATIO",
     "GOAL_LOADER_OVER_TRAIN",
@@ -378,7 +378,6 @@ def add_bench_arguments(parser) -> None:
 def bench_cli(args, run_bench) -> int:
     """Runs a twin's run_bench from parsed add_bench_arguments flags; prints a summary, writes
     --json. Returns the exit status (2 with the reason on stderr for a missing input)."""
-    import json
     import sys
 
     from .config import load_config
@@ -396,11 +395,19 @@ def bench_cli(args, run_bench) -> int:
     for k in BENCH_KEYS:
         v = report.get(k)
         print(f"{k:24s} {v:.4g}" if isinstance(v, float) else f"{k:24s} {v}")
-    if args.json is not None:
-        text = json.dumps(report, indent=1, default=str)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.json).write_text(text + "\n")
+    write_json_report(report, args.json)
     return 0
+
+
+def write_json_report(report: dict, where) -> None:
+    """--json: None (nothing), "-" (stdout) or a file path (parents created)."""
+    import json
+
+    if where is None:
+        return
+    text = json.dumps(report, indent=1, default=str)
+    if where == "-":
+        print(text)
+    else:
+        Path(where).parent.mkdir(parents=True, exist_ok=True)
+        Path(where).write_text(text + "\n")
