@@ -28,11 +28,8 @@ error lies that close to 2 m); measured: none flipped.
 
 from __future__ import annotations
 
-import os
 import warnings
 
-os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true "
-                                   "--xla_backend_optimization_level=0")  # compile time
 
 import numpy as np
 import pytest
@@ -156,7 +153,7 @@ def test_torch_bf16_metrics_match_fp32(trained):
         _assert_close(metrics[way], ref, "torch", way)
 
 
-@pytest.mark.slow  # pmjax eager forward over three frames, twice
+@pytest.mark.heavy  # pmjax eager forward over three frames, twice (pmjax bf16 is for GPU/TPU)
 def test_jax_bf16_metrics_match_fp32(trained):
     """The same trained weights in pmjax (parity.twins): float32 equals pmtorch's metrics
     (parity, 1e-5 relative), bfloat16 (pmjax's own bf16 path, residual stream in bf16) is

@@ -21,7 +21,7 @@ from pmjax.model import build_model
 from pmjax.testing import random_batch
 
 
-@pytest.mark.slow
+@pytest.mark.heavy  # also shown by parity check's training part (pmjax clip_loss scans)
 def test_scan_equals_unrolled_loop():
     cfg = load_config("tiny")
     batch = random_batch(cfg, B=2, N=8, M=16, seed=3, G=3)

@@ -2,11 +2,8 @@
 against independent references, and padding invariance."""
 
 import json
-import os
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true "
-                                   "--xla_backend_optimization_level=0")  # compile time
 
 import jax
 import jax.numpy as jnp

@@ -7,8 +7,6 @@ import sys
 import textwrap
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true "
-                                   "--xla_backend_optimization_level=0")  # compile time
 
 import jax
 import numpy as np

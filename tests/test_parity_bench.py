@@ -22,7 +22,7 @@ SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_dims=[3
          "model.interaction_blocks=1")
 # compile-time XLA flags and rbg dropout keys (about 3x faster train-step compile), as the
 # pmjax tests use; the children inherit the environment.
-XLA_FAST = "--xla_llvm_disable_expensive_passes=true --xla_backend_optimization_level=0"
+from conftest import TEST_XLA_FLAGS as XLA_FAST  # noqa: E402  (the suite-wide fast-compile flags)
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +41,8 @@ def merged(tmp_path_factory):
     return m
 
 
-@pytest.mark.slow  # two child processes, the jax one compiles a train step
+@pytest.mark.heavy  # two child processes, the jax one compiles a train step; each twin's
+# bench keys are checked in test_bench.py, the ratios by hand below
 def test_parity_bench_both_twins(merged):
     assert list(merged["twins"]) == ["jax", "torch"] and merged["errors"] == {}
     for twin, r in merged["twins"].items():

@@ -19,8 +19,6 @@ through the module-level jit caches of parity.check and parity.train_parts.
 import json
 import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false "
-                      "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true")
 
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
@@ -31,7 +29,7 @@ from pmcore.config import CONFIG_DIR, load_config  # noqa: E402
 
 PRESETS = sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
 DIRECTIONS = ["torch2jax", "jax2torch"]
-full = pytest.mark.skipif(os.environ.get("PM_PARITY_FULL") != "1",
+full = pytest.mark.skipif("1" not in (os.environ.get("PM_PARITY_FULL"), os.environ.get("PM_FULL")),
                           reason="heavy parity check (XLA compile of train graphs); set PM_PARITY_FULL=1")
 
 
