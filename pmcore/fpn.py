@@ -8,11 +8,14 @@ of fpn_conv(lateral[0]). Both twins compute only the steps that last output depe
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 __all__ = ["interpolation_matrix", "fpn_suffix_starts"]
 
 
+@lru_cache(maxsize=64)
 def interpolation_matrix(l_in: int, length: int) -> np.ndarray:
     """The (length, l_in) float32 matrix of F.interpolate(mode="linear", align_corners=False):
     src = (dst + 0.5) * (L_in / L_out) - 0.5 clamped at >= 0, i0 = floor(src),
@@ -27,6 +30,7 @@ def interpolation_matrix(l_in: int, length: int) -> np.ndarray:
     mat = np.zeros((length, l_in), np.float32)
     np.add.at(mat, (np.arange(length), i0), np.float32(1.0) - w)
     np.add.at(mat, (np.arange(length), i1), w)
+    mat.flags.writeable = False              # cached: every forward of both twins reads it
     return mat
 
 
@@ -37,8 +41,13 @@ def fpn_suffix_starts(lengths) -> list[int]:
     from a_i read, through the interpolation, level i+1 from a_{i+1} = the first column of
     the interpolation rows >= a_i that is non-zero.
     """
+    return list(_suffix_starts(tuple(int(n) for n in lengths)))
+
+
+@lru_cache(maxsize=64)
+def _suffix_starts(lengths: tuple) -> tuple:
     starts = [max(lengths[0] - 2, 0)]
     for i in range(1, len(lengths)):
         rows = interpolation_matrix(lengths[i], lengths[i - 1])[starts[-1]:]
         starts.append(int(np.flatnonzero(rows.any(0)).min()))
-    return starts
+    return tuple(starts)

@@ -66,9 +66,7 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
     outputs, memory = model(f, None, train=train, key=keys[0])
     total, p = frame_loss(outputs, f, cfg)
     frames, parts = [total], dict(p)
-    if G == 1:
-        pass
-    elif not scan:
+    if G > 1 and not scan:
         for g in range(1, G):
             f = frame_of(batch, g)
             outputs, memory = model(f, memory, train=train, key=keys[g])
@@ -76,7 +74,7 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
             total = total + loss
             frames.append(loss)
             parts = {k: parts[k] + p[k] for k in parts}
-    else:
+    elif G > 1:
         graphdef, stats, rest = nnx.split(model, nnx.BatchStat, ...)
 
         def body(carry, xs):

@@ -15,18 +15,15 @@ __all__ = ["dropout", "keep_mask", "drop_path", "Mlp", "Attention", "Block", "Ba
 _KEEP_BITS = 15  # dropout resolution on CPU: p is rounded to a multiple of 2^-15
 
 
-def keep_mask(shape, p: float, device=None) -> torch.Tensor:
+def keep_mask(shape, p: float) -> torch.Tensor:
     """Bool mask of `shape`, each entry False with probability p (independently), on CPU from
     raw generator bits: one 64-bit draw of torch's default generator gives four 16-bit lanes,
     of which the low 15 bits are compared with round(p * 2^15). Measured about 4x cheaper
     than `bernoulli_` (one generator call per entry); bernoulli_ masks were a third of a
-    RealMotion train step on CPU. Elsewhere (CUDA, NPU) the device's own bernoulli is used.
-    Reproducible under torch.manual_seed like F.dropout (not the same masks)."""
+    RealMotion train step on CPU (`dropout` uses F.dropout on CUDA / NPU). Reproducible under torch.manual_seed like F.dropout (not the same masks)."""
     n = 1
     for d in shape:
         n *= int(d)
-    if device is not None and torch.device(device).type != "cpu":
-        return torch.empty(shape, device=device).bernoulli_(1.0 - p).bool()
     # int64 random_() fills [0, 2^63): the top bit of every 4th 16-bit lane is always 0,
     # so only the low 15 bits of each lane are used.
     bits = torch.empty((n + 3) // 4, dtype=torch.int64).random_().view(torch.int16)[:n]
@@ -132,7 +129,7 @@ class Attention(nn.Module):
             scores = scores + bias
         acc = scores if scores.dtype == torch.float64 else scores.float()
         probs = torch.softmax(acc, dim=-1).to(q.dtype)              # float32 (or wider)
-        if any_key is not None and not bool(any_key.all()):
+        if any_key is not None:
             probs = probs * any_key.to(probs.dtype)
         probs = dropout(probs, self.attn_drop, self.training)
         out = torch.matmul(probs.view(b, hkv, r * sq, sk), v)        # (B, Hkv, r*Sq, Dh)

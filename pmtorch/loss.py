@@ -66,8 +66,7 @@ def clip_loss(model, arrays: dict, cfg, others_denominators=None):
     """
     frames = frames_trained(cfg)
     memory, total, parts, out = None, 0.0, [], None
-    run = range(cfg.data.num_frames) if len(frames) > 1 else frames
-    run = list(run)
+    run = list(range(cfg.data.num_frames)) if len(frames) > 1 else list(frames)
     for g in run:
         fr = {k: v[g] for k, v in arrays.items()}
         out, memory = model(fr, memory, need_memory=g != run[-1])  # the last memory is unused

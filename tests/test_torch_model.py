@@ -287,7 +287,7 @@ def test_interpolation_matrix_equals_interpolate(l_in, l_out):
     from pmcore.fpn import interpolation_matrix
 
     x = torch.randn(3, 5, l_in)
-    mat = torch.from_numpy(interpolation_matrix(l_in, l_out))
+    mat = torch.from_numpy(interpolation_matrix(l_in, l_out).copy())
     torch.testing.assert_close(x @ mat.T, interpolate_linear(x, l_out), atol=1e-6, rtol=0)
 
 
