@@ -41,7 +41,8 @@ def matmul_gflops(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> float:
 
 
 def forward_fns(model):
-    """(jitted first-frame forward, jitted forward with memory), eval mode: f(state, frame[, mem])."""
+    """(jitted first-frame forward, jitted forward with memory, jitted last frame of a clip:
+    with memory, need_memory=False), eval mode: f(state, frame[, mem])."""
     graphdef, _ = nnx.split(model)
 
     @jax.jit
@@ -54,7 +55,11 @@ def forward_fns(model):
         out, new = nnx.merge(graphdef, state)(f, mem)
         return out, new
 
-    return first, step
+    @jax.jit
+    def last(state, f, mem):
+        return nnx.merge(graphdef, state)(f, mem, need_memory=False)[0]
+
+    return first, step, last
 
 
 def _block(tree):
@@ -64,14 +69,16 @@ def _block(tree):
 def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
     """(three-frame clip ms, one sub-scene with memory ms), eval, medians (compiled first)."""
     _, state = nnx.split(model)
-    first, step = forward_fns(model)
+    first, step, last = forward_fns(model)
     G = arrays["x_key_valid"].shape[0]
     frames = [{k: jnp.asarray(v) for k, v in frame(arrays, g).items()} for g in range(G)]
 
-    def clip():
+    def clip():  # as pmtorch's: the last frame's memory is not computed
         out, mem = first(state, frames[0])
-        for f in frames[1:]:
+        for f in frames[1:-1]:
             out, mem = step(state, f, mem)
+        if G > 1:
+            out = last(state, frames[-1], mem)
         return _block(out)
 
     clip_t = pb.time_calls(clip, repeat)["median_s"]
@@ -106,7 +113,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
 
     flops = {"model": pb.llm_flops(cfg.llm, B * S, B * S * S),
              "fast_padded": pb.llm_flops(cfg.llm, B * S, B * S * S),
-             "fast_packed": pb.llm_flops(cfg.llm, Tb, Tb * Tb)}
+             "fast_packed": pb.llm_flops(cfg.llm, Tb, B * S * S)}  # attention on the grid
     out = {}
     for kind, fl in flops.items():
         if ways is not None and kind not in ways:
@@ -124,11 +131,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
 
 
 def _plain_llm(stack, x, kv):
-    if stack.compute_dtype == "bfloat16":
-        return stack._bf16(x, kv, None)
-    for layer in stack.layers:
-        x = layer(x, kv_valid=kv)
-    return stack.norm(x)
+    return stack.padded(x, kv)
 
 
 def _use_fast_llm(model, cfg) -> bool:

@@ -55,8 +55,14 @@ class DecoderLayer(nnx.Module):
         self.post_attention_layernorm = RMSNorm(H, cfg.rms_eps)
         self.mlp = SwiGLU(H, cfg.intermediate_size, rngs=rngs)
 
-    def __call__(self, x, kv_valid=None):
-        h = x + self.self_attn(self.input_layernorm(x), kv_valid=kv_valid)
+    def __call__(self, x, kv_valid=None, n_query=None):
+        """n_query: only the first n_query tokens are computed as queries (all are keys);
+        returns (B, n_query, H) then."""
+        n = self.input_layernorm(x)
+        if n_query is None:
+            h = x + self.self_attn(n, kv_valid=kv_valid)
+        else:
+            h = x[:, :n_query] + self.self_attn(n[:, :n_query], n, kv_valid=kv_valid)
         return h + self.mlp(self.post_attention_layernorm(h))
 
 
@@ -78,30 +84,32 @@ class LLMStack(nnx.Module):
         self.pack_tokens = cfg.pack_tokens
         _freeze_all(self)
 
-    def __call__(self, x, kv_valid=None, taps: dict | None = None):
-        """x (B, S, H), kv_valid (B, S) -> (B, S, H)."""
+    def __call__(self, x, kv_valid=None, taps: dict | None = None, n_query: int | None = None):
+        """x (B, S, H), kv_valid (B, S) -> (B, S, H). n_query: only the outputs of the first
+        n_query tokens are read (the agents, when the sub-scene's memory is not needed): the
+        last layer computes those as queries, every token stays a key, rows >= n_query are 0."""
         if self.pack_tokens:
             from pmjax.packing import fast_llm
 
-            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps)
-        if self.compute_dtype == "bfloat16":
-            return self._bf16(x, kv_valid, taps)
-        for j, layer in enumerate(self.layers):
-            x = layer(x, kv_valid=kv_valid)
-            if taps is not None:
-                taps[f"llm.layers.{j}"] = x
-        return self.norm(x)
+            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps, n_query=n_query)
+        return self.padded(x, kv_valid, taps, n_query)
 
-    def _bf16(self, x, kv_valid, taps):
-        graphdef, state = nnx.split(self)
-        state = jax.tree.map(lambda a: a.astype(jnp.bfloat16), state)
-        low = nnx.merge(graphdef, state)
-        h = x.astype(jnp.bfloat16)
+    def padded(self, x, kv_valid=None, taps: dict | None = None, n_query: int | None = None):
+        """The layers on the padded (B, S) grid, whatever llm.pack_tokens says (the reference
+        the fast forward is tested against)."""
+        low = self
+        if self.compute_dtype == "bfloat16":
+            graphdef, state = nnx.split(self)
+            low = nnx.merge(graphdef, jax.tree.map(lambda a: a.astype(jnp.bfloat16), state))
+            x = x.astype(jnp.bfloat16)
+        S, last = x.shape[1], len(low.layers) - 1
         for j, layer in enumerate(low.layers):
-            h = layer(h, kv_valid=kv_valid)
+            x = layer(x, kv_valid=kv_valid, n_query=n_query if j == last else None)
             if taps is not None:
-                taps[f"llm.layers.{j}"] = h.astype(jnp.float32)
-        return low.norm(h.astype(jnp.float32)).astype(jnp.float32)
+                taps[f"llm.layers.{j}"] = x.astype(jnp.float32)
+        if n_query is not None:
+            x = jnp.concatenate([x, jnp.zeros((x.shape[0], S - n_query, x.shape[2]), x.dtype)], 1)
+        return low.norm(x.astype(jnp.float32)).astype(jnp.float32)
 
 
 def _freeze_all(module: nnx.Module) -> None:

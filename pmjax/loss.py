@@ -49,32 +49,45 @@ def frame_loss(outputs: dict, frame: dict, cfg=None):
     return loss, {"reg_loss": reg, "cls_loss": cls, "others_reg_loss": others}
 
 
-def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: bool | None = None):
+def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: bool | None = None,
+              trim_last: bool | None = None):
     """Sum of frame losses over the G sub-scenes, memory carried (not detached, D.2).
 
     batch: (G, B, ...) arrays. Returns (loss, aux) with aux = {"parts": per-part sums,
     "frames": [frame loss], "outputs": last frame's outputs, "memory": last memory}.
-    scan (default: G >= 3): frames 2..G run as one `lax.scan` body (the same computation;
-    XLA compiles one copy of the with-memory frame instead of G - 1, forward and backward).
-    BatchNorm running statistics are threaded through the scan and written back to `model`.
+    trim_last (default: the model has an LLM block): the last frame runs with
+    need_memory=False, as in pmtorch: its memory is never used, so the frozen block's last
+    layer computes only the agent tokens (the same loss; aux["memory"] is then None).
+    scan (default: at least two frames between the first and the trimmed last): those frames
+    run as one `lax.scan` body (the same computation; XLA compiles one copy of the
+    with-memory frame instead of one per frame, forward and backward). BatchNorm running
+    statistics are threaded through the scan and written back to `model`.
     """
     G = batch["x_valid"].shape[0]
     keys = [None] * G if key is None else list(jax.random.split(key, G))
+    if trim_last is None:
+        trim_last = getattr(model, "llm", None) is not None
+    end = G - 1 if trim_last and G > 1 else G             # frames 1..end-1 run in the middle
     if scan is None:
-        scan = G >= 3
+        scan = end - 1 >= 2
     f = frame_of(batch, 0)
-    outputs, memory = model(f, None, train=train, key=keys[0])
+    outputs, memory = model(f, None, train=train, key=keys[0],
+                            need_memory=not (trim_last and G == 1))
     total, p = frame_loss(outputs, f, cfg)
     frames, parts = [total], dict(p)
-    if G > 1 and not scan:
-        for g in range(1, G):
+
+    def add(loss, p):
+        nonlocal total, parts
+        total = total + loss
+        frames.append(loss)
+        parts = {k: parts[k] + p[k] for k in parts}
+
+    if end - 1 >= 1 and not scan:
+        for g in range(1, end):
             f = frame_of(batch, g)
             outputs, memory = model(f, memory, train=train, key=keys[g])
-            loss, p = frame_loss(outputs, f, cfg)
-            total = total + loss
-            frames.append(loss)
-            parts = {k: parts[k] + p[k] for k in parts}
-    elif G > 1:
+            add(*frame_loss(outputs, f, cfg))
+    elif end - 1 >= 1:
         graphdef, stats, rest = nnx.split(model, nnx.BatchStat, ...)
 
         def body(carry, xs):
@@ -85,12 +98,16 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
             loss, p = frame_loss(out, f, cfg)
             return (nnx.state(m, nnx.BatchStat), memory), (loss, p, out)
 
-        xs = ({name: v[1:] for name, v in model_arrays(batch).items()},
-              None if key is None else jnp.stack(keys[1:]))
+        xs = ({name: v[1:end] for name, v in model_arrays(batch).items()},
+              None if key is None else jnp.stack(keys[1:end]))
         (stats, memory), (losses, p, outs) = jax.lax.scan(body, (stats, memory), xs)
         nnx.update(model, stats)
         total = total + losses.sum()
-        frames += [losses[i] for i in range(G - 1)]
+        frames += [losses[i] for i in range(end - 1)]
         parts = {k: parts[k] + p[k].sum() for k in parts}
         outputs = jax.tree.map(lambda v: v[-1], outs)
+    if end < G:
+        f = frame_of(batch, G - 1)
+        outputs, memory = model(f, memory, train=train, key=keys[G - 1], need_memory=False)
+        add(*frame_loss(outputs, f, cfg))
     return total, {"parts": parts, "frames": frames, "outputs": outputs, "memory": memory}

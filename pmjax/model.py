@@ -111,11 +111,13 @@ class PanguMotion(nnx.Module):
 
     # ----------------------------------------------------------------- forward
     def __call__(self, frame: dict, memory: dict | None = None, train: bool = False,
-                 key=None, taps: bool = False):
+                 key=None, taps: bool = False, need_memory: bool = True):
         """frame: per-frame arrays (pmcore.contract.frame). Returns (outputs, new_memory).
 
         Dropout / drop-path run only with train=True and a PRNG key; BatchNorm uses batch
-        statistics (and updates its running stats) when train=True.
+        statistics (and updates its running stats) when train=True. need_memory=False (the
+        last frame of a clip): the new memory is None, and the frozen block's last layer
+        computes only the N agent tokens the heads read (lane tokens are keys only).
         """
         f = {k: jnp.asarray(v) for k, v in frame.items()}
         t = {} if taps else None
@@ -153,7 +155,8 @@ class PanguMotion(nnx.Module):
             h = self.llm_in(x)
             if t is not None:
                 t["llm_in"] = h
-            h = self.llm(h, kv_valid=key_valid, taps=t)
+            h = self.llm(h, kv_valid=key_valid, taps=t,
+                         n_query=None if need_memory else N)  # last frame: agents only
             if t is not None:
                 t["llm"] = h
             h = self.llm_out(h)
@@ -173,15 +176,17 @@ class PanguMotion(nnx.Module):
             if t is not None:
                 t["traj_interact"], t["y_hat_refined"] = x_mode, y_hat
 
+        out = {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
+        if t is not None:
+            out["taps"] = t
+        if not need_memory:
+            return out, None
         new_memory = {
             "x_encoder": x, "x_valid": key_valid, "x_type_mask": type_mask,
             "origin": f["origin"], "theta": f["theta"], "timestamp": f["timestamp"],
             "x_mode": x_mode,
             "glo_y_hat": jnp.einsum("bkfi,bji->bkfj", jax.lax.stop_gradient(y_hat), rot),
         }
-        out = {"y_hat": y_hat, "pi": pi, "y_hat_others": y_hat_others}
-        if t is not None:
-            out["taps"] = t
         return out, new_memory
 
     def _trajectory_stream(self, f, memory, x_mode, y_hat, rot, mem_pose, zero_pose, key):

@@ -5,9 +5,10 @@ repeated K/V, optional bfloat16 weights stored once.
 on the real tokens (padded positions of the result are zero when packing):
 - pack_tokens: the real tokens of the whole batch are gathered into one (T, H) matrix, T the
   smallest of `pack_sizes(B * S)` that holds them, so the projections and the MLP (98 % of the
-  FLOPs) run on (nearly) real tokens only; attention stays within each scene through a segment
-  mask (T, T). Shapes must be static under jit, so every size is a branch of one `lax.switch`:
-  a (B, S) grid compiles once, and only the chosen branch runs.
+  FLOPs) run on (nearly) real tokens only; attention
+  runs within each scene on the (B, S) grid (q, k, v put back on it: B S^2 score pairs, not
+  the T^2 of a segment mask). Shapes must be static under jit, so every size is a branch of
+  one `lax.switch`: a (B, S) grid compiles once, and only the chosen branch runs.
 - GQA: q is viewed as (B, S, Hkv, r, Dh) and scored against k (B, S, Hkv, Dh) by einsum;
   K/V are never repeated.
 - compute_dtype "bfloat16": matmul inputs in bfloat16 with float32 accumulation, the residual
@@ -74,34 +75,55 @@ def _rms(x, w, eps):
     return w.astype(jnp.float32) * (x * jax.lax.rsqrt(jnp.mean(x * x, -1, keepdims=True) + eps))
 
 
-def _attention(h, w, heads, allowed, dtype):
-    """h (B, S, H) float32 normed; allowed broadcastable to (B, Hkv, r, S, S) bool."""
-    Hq, Hkv, Dh = heads
-    B, S, _ = h.shape
-    q = _dot(h, w["q"], w["qb"], dtype).reshape(B, S, Hkv, Hq // Hkv, Dh)      # (B, S, Hkv, r, Dh)
-    k = _dot(h, w["k"], w["kb"], dtype).reshape(B, S, Hkv, Dh)
-    v = _dot(h, w["v"], w["vb"], dtype).reshape(B, S, Hkv, Dh)
+def _scene_attention(q, k, v, allowed, dtype):
+    """q (B, Lq, Hkv, r, Dh), k, v (B, S, Hkv, Dh) float32, allowed broadcastable to
+    (B, Hkv, r, Lq, S) bool -> (B, Lq, Hq*Dh) float32. Rows with no allowed key give zero."""
+    B, Lq, Hkv, r, Dh = q.shape
     s = jnp.einsum("bqgrd,bkgd->bgrqk", q.astype(dtype), k.astype(dtype),
-                   preferred_element_type=jnp.float32) * Dh ** -0.5             # (B, Hkv, r, S, S)
+                   preferred_element_type=jnp.float32) * Dh ** -0.5             # (B, Hkv, r, Lq, S)
     s = jnp.where(allowed, s, -jnp.inf)
     smax = jnp.max(s, -1, keepdims=True)
     e = jnp.where(allowed, jnp.exp(s - jnp.where(jnp.isfinite(smax), smax, 0.0)), 0.0)
     den = jnp.sum(e, -1, keepdims=True)
     p = e / jnp.where(den > 0, den, 1.0)                                        # empty rows -> 0
-    o = jnp.einsum("bgrqk,bkgd->bqgrd", p.astype(dtype), v.astype(dtype),
-                   preferred_element_type=jnp.float32).reshape(B, S, Hq * Dh)
-    return _dot(o, w["o"], w["ob"], dtype)
+    return jnp.einsum("bgrqk,bkgd->bqgrd", p.astype(dtype), v.astype(dtype),
+                      preferred_element_type=jnp.float32).reshape(B, Lq, Hkv * r * Dh)
 
 
-def _layers(h, weights, eps, heads, allowed, dtype, taps=None, emit=None):
+def _mlp(h, w, eps, dtype):
+    g = _rms(h, w["post_norm"], eps)
+    return _dot(jax.nn.silu(_dot(g, w["gate"], None, dtype)) * _dot(g, w["up"], None, dtype),
+                w["down"], None, dtype)
+
+
+def _layer(h, w, eps, heads, allowed, dtype, n_query=None):
+    """One layer on the padded grid h (B, S, H) float32; n_query: only the first n_query tokens
+    are queries (every token a key) and (B, n_query, H) comes back."""
+    Hq, Hkv, Dh = heads
+    B, S, _ = h.shape
+    hn = _rms(h, w["in_norm"], eps)
+    hq = hn if n_query is None else hn[:, :n_query]
+    q = _dot(hq, w["q"], w["qb"], dtype).reshape(B, hq.shape[1], Hkv, Hq // Hkv, Dh)
+    k = _dot(hn, w["k"], w["kb"], dtype).reshape(B, S, Hkv, Dh)
+    v = _dot(hn, w["v"], w["vb"], dtype).reshape(B, S, Hkv, Dh)
+    h = (h if n_query is None else h[:, :n_query]) + _dot(
+        _scene_attention(q, k, v, allowed, dtype), w["o"], w["ob"], dtype)
+    return h + _mlp(h, w, eps, dtype)
+
+
+def _layers(h, weights, eps, heads, allowed, dtype, taps=None, emit=None, n_query=None):
+    last = len(weights) - 1
     for j, w in enumerate(weights):
-        h = h + _attention(_rms(h, w["in_norm"], eps), w, heads, allowed, dtype)
-        g = _rms(h, w["post_norm"], eps)
-        h = h + _dot(jax.nn.silu(_dot(g, w["gate"], None, dtype)) * _dot(g, w["up"], None, dtype),
-                     w["down"], None, dtype)
+        h = _layer(h, w, eps, heads, allowed, dtype, n_query if j == last else None)
         if taps is not None:
-            taps[f"llm.layers.{j}"] = emit(h)
+            taps[f"llm.layers.{j}"] = emit(_pad_queries(h, allowed.shape[-1]))
     return h
+
+
+def _pad_queries(h, S):
+    """(B, n, H) -> (B, S, H) with zero rows n..S-1."""
+    B, n, H = h.shape
+    return h if n == S else jnp.concatenate([h, jnp.zeros((B, S - n, H), h.dtype)], 1)
 
 
 def _plan(kv_valid):
@@ -115,25 +137,60 @@ def _plan(kv_valid):
     return index, dest
 
 
-def _packed(T, eps, heads, dtype, x, index, dest, weights, norm):
-    """One branch: the first T slots of the plan (all real tokens fit); returns (B, S, H)."""
+def _to_grid(a, dest, T, B, S):
+    """Packed rows a (T, C) -> the (B, S, C) grid, zero at padded positions."""
+    rows = jnp.concatenate([a, jnp.zeros((1, a.shape[-1]), a.dtype)])
+    return rows[jnp.minimum(dest, T)].reshape(B, S, -1)
+
+
+def _to_rows(g, idx):
+    """The (B, S, C) grid -> its rows idx (T,), index B*S giving a zero row."""
+    B, S, C = g.shape
+    return jnp.concatenate([g.reshape(B * S, C), jnp.zeros((1, C), g.dtype)])[idx]
+
+
+def _packed(T, eps, heads, dtype, n_query, x, index, dest, kv_valid, weights, norm):
+    """One branch: the first T slots of the plan (all real tokens fit); returns (B, S, H).
+
+    Projections and the MLP run on the T packed rows; attention runs per scene on the (B, S)
+    grid (q, k, v put back on the grid: B S^2 score pairs, not the T^2 of a segment mask).
+    n_query: the last layer computes only the first n_query tokens of each scene as queries
+    (the agents; every real token stays a key), on the (B, n_query) grid; other rows are zero.
+    """
+    Hq, Hkv, Dh = heads
     B, S, H = x.shape
     idx = index[:T]                                                            # (T,)
-    slot = idx < B * S
-    segment = jnp.where(slot, idx // S, -1)
-    allowed = (segment[:, None] == segment[None, :]) & slot[None, :]           # (T, T)
-    rows = jnp.concatenate([x.reshape(B * S, H), jnp.zeros((1, H), x.dtype)])
-    h = rows[idx][None].astype(jnp.float32)                                    # (1, T, H)
-    h = _layers(h, weights, eps, heads, allowed[None, None, None], dtype)
-    h = jnp.concatenate([_rms(h, norm, eps)[0], jnp.zeros((1, H), jnp.float32)])  # (T+1, H)
-    return h[jnp.minimum(dest, T)].reshape(B, S, H)
+    allowed = kv_valid[:, None, None, None, :]                                 # (B, 1, 1, 1, S)
+    grid = lambda a: _to_grid(a, dest, T, B, S)
+    h = _to_rows(x.astype(jnp.float32), idx)                                   # (T, H)
+    last = len(weights) - 1
+    for j, w in enumerate(weights):
+        hn = _rms(h, w["in_norm"], eps)
+        k = grid(_dot(hn, w["k"], w["kb"], dtype)).reshape(B, S, Hkv, Dh)
+        v = grid(_dot(hn, w["v"], w["vb"], dtype)).reshape(B, S, Hkv, Dh)
+        if n_query is not None and j == last:
+            n = n_query
+            q = _dot(grid(hn)[:, :n], w["q"], w["qb"], dtype).reshape(B, n, Hkv, Hq // Hkv, Dh)
+            a = grid(h)[:, :n] + _dot(_scene_attention(q, k, v, allowed, dtype), w["o"], w["ob"], dtype)
+            a = a + _mlp(a, w, eps, dtype)                                      # (B, n, H)
+            out = _rms(a, norm, eps) * kv_valid[:, :n, None]
+            return _pad_queries(out, S)
+        q = grid(_dot(hn, w["q"], w["qb"], dtype)).reshape(B, S, Hkv, Hq // Hkv, Dh)
+        o = _to_rows(_scene_attention(q, k, v, allowed, dtype), idx)            # (T, Hq*Dh)
+        h = h + _dot(o, w["o"], w["ob"], dtype)
+        h = h + _mlp(h, w, eps, dtype)
+    return grid(_rms(h, norm, eps))
 
 
-def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | None = None):
+def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | None = None,
+             n_query: int | None = None):
     """The LLMStack forward on x (B, S, H), kv_valid (B, S) bool -> (B, S, H) float32.
 
     Equal to `stack(x, kv_valid)` on real tokens in float32 (to rounding). Taps of the layers
-    are only recorded without packing.
+    are only recorded without packing. n_query (the last frame of a clip, whose memory is
+    unused): the last layer computes only the first n_query tokens of each scene as queries
+    (every real token stays a key); rows n_query.. come out zero (with packing, also the
+    padded rows).
     """
     B, S, _ = x.shape
     if kv_valid is None:
@@ -146,11 +203,12 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
     norm = stack.norm.scale[...]
     if not pack_tokens:
         allowed = kv_valid[:, None, None, None, :]
-        h = _layers(x.astype(jnp.float32), weights, eps, heads, allowed, dtype, taps, lambda v: v)
-        return _rms(h, norm, eps)
+        h = _layers(x.astype(jnp.float32), weights, eps, heads, allowed, dtype, taps, lambda v: v,
+                    n_query=n_query)
+        return _pad_queries(_rms(h, norm, eps), S)
     sizes = pack_sizes(B * S)
     count = jnp.sum(kv_valid)
     branch = jnp.searchsorted(jnp.asarray(sizes), count)                       # first size >= count
     index, dest = _plan(kv_valid)
-    fns = [functools.partial(_packed, T, eps, heads, dtype) for T in sizes]
-    return jax.lax.switch(branch, fns, x, index, dest, weights, norm)
+    fns = [functools.partial(_packed, T, eps, heads, dtype, n_query) for T in sizes]
+    return jax.lax.switch(branch, fns, x, index, dest, kv_valid, weights, norm)

@@ -82,7 +82,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
             "fast_padded": (lambda: fast_llm(stack, x, kv, pack_tokens=False),
                             pb.llm_flops(cfg.llm, B * S, B * S * S)),
             "fast_packed": (lambda: fast_llm(stack, x, kv, pack_tokens=True),
-                            pb.llm_flops(cfg.llm, T, T * T))}
+                            pb.llm_flops(cfg.llm, T, B * S * S))}  # attention on the grid
     out = {}
     with torch.no_grad():
         for name, (fn, flops) in ways.items():

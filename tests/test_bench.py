@@ -234,6 +234,102 @@ def test_jax_packed_equals_padded():
     assert np.linalg.norm(d) / np.linalg.norm(np.asarray(ref)[real]) < BF16_REL
 
 
+@pytest.mark.slow  # XLA compiles
+@pytest.mark.parametrize("layers", [[0], pytest.param([0, 1], marks=pytest.mark.heavy)])
+def test_jax_packed_and_padded_query_subset(layers):
+    """n_query (pmtorch's query_valid of the agents): the last layer computes the first
+    n_query tokens of each scene as queries, packed and padded; equal to the full forward on
+    those rows (values and input gradients), zero elsewhere, and the other tokens still act
+    as keys (their inputs get gradient)."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from pmjax.llm import LLMStack, load_llm_tensors
+    from pmjax.packing import fast_llm
+
+    cfg = _tiny(layers=layers)
+    stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
+    load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
+    w = pb.wide_batch(cfg, 4)
+    n = w["x_key_valid"].shape[-1]
+    kv = jnp.asarray(_valid(cfg))
+    x = jax.random.normal(jax.random.key(0), kv.shape + (cfg.llm.hidden_size,))
+    wanted = np.zeros(kv.shape, bool)
+    wanted[:, :n] = True
+    wanted &= np.asarray(kv)
+    r = jax.random.normal(jax.random.key(1), x.shape) * wanted[..., None]
+    graphdef, state = nnx.split(stack)
+
+    def value_and_grad(kind):
+        def run(x):
+            s = nnx.merge(graphdef, state)
+            if kind == "ref":
+                return s.padded(x, kv)
+            return fast_llm(s, x, kv, pack_tokens=kind == "pack", n_query=n)
+        y, vjp = jax.vjp(run, x)
+        return y, vjp(r)[0]
+
+    f = jax.jit(value_and_grad, static_argnums=0)
+    (ref, g_ref), (pk, g_pk), (pd, g_pd) = [f(k) for k in ("ref", "pack", "pad")]
+    real = np.asarray(kv)
+    for sub, g_sub in ((pk, g_pk), (pd, g_pd)):
+        sub, g_sub = np.asarray(sub), np.asarray(g_sub)
+        assert np.abs(np.asarray(ref) - sub)[wanted].max() < 1e-5
+        assert np.abs(sub[:, n:]).max() == 0.0
+        assert np.abs(np.asarray(g_ref) - g_sub)[real].max() < 1e-5
+        assert np.abs(g_sub[real & ~wanted]).max() > 0        # lanes act as keys
+    assert np.abs(np.asarray(pk)[~wanted]).max() == 0.0       # packed: padded agents zero too
+
+
+@pytest.mark.slow  # XLA compiles
+@pytest.mark.parametrize("pack", [True, False])
+def test_jax_model_need_memory_false_same_heads(pack):
+    """The pmjax twin of test_torch_model_need_memory_false_same_heads: need_memory=False
+    gives the same heads, no memory, and the LLM's lane rows are not computed."""
+    import jax.numpy as jnp
+
+    from pmcore.contract import frame, model_arrays
+    from pmjax.model import build_model
+
+    cfg = _tiny(["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
+                 "model.agent_drop_path=0.0"], pack_tokens=pack, layers=[0, 1])
+    model = build_model(cfg, seed=0)
+    f = {k: jnp.asarray(v) for k, v in frame(model_arrays(pb.wide_batch(cfg, 3)), 0).items()}
+    full, mem = model(f, None)
+    last, none = model(f, None, need_memory=False, taps=True)
+    assert none is None and mem is not None
+    for k in ("y_hat", "pi", "y_hat_others"):
+        assert np.abs(np.asarray(full[k] - last[k])).max() < 1e-5, k
+    N = f["x_key_valid"].shape[-1]
+    llm = np.asarray(last["taps"]["llm"])
+    assert np.abs(llm[:, N:]).max() == 0 and np.abs(llm[:, :N]).max() > 0
+
+
+def test_jax_clip_loss_trim_last_same_losses():
+    """clip_loss's trim_last (the last frame with need_memory=False, as pmtorch's clip_loss)
+    gives the frame losses of the untrimmed clip (eager, tiny preset, dropout off; the
+    gradients through the trimmed layer are test_jax_packed_and_padded_query_subset's, and
+    the parity check's training part compares the trimmed clip's gradients with pmtorch's)."""
+    from pmjax.loss import clip_loss
+    from pmjax.model import build_model
+    from pmjax.testing import random_batch
+
+    cfg = _tiny(["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
+                 "model.agent_drop_path=0.0"], pack_tokens=True)
+    batch = random_batch(cfg, B=2, N=8, M=16, seed=3, G=3)
+    model = build_model(cfg, seed=0)
+    res = {trim: clip_loss(model, batch, cfg, train=False, trim_last=trim) for trim in (False, True)}
+    (l0, a0), (l1, a1) = res[False], res[True]
+    assert a1["memory"] is None and a0["memory"] is not None and len(a1["frames"]) == 3
+    np.testing.assert_allclose([float(v) for v in a1["frames"]], [float(v) for v in a0["frames"]],
+                               rtol=1e-5)
+    np.testing.assert_allclose(float(l1), float(l0), rtol=1e-5)
+    for k in ("y_hat", "pi"):
+        np.testing.assert_allclose(np.asarray(a1["outputs"][k]), np.asarray(a0["outputs"][k]),
+                                   rtol=1e-5, atol=1e-5)
+
+
 # ------------------------------------------------------------------ run_bench, both twins
 def test_torch_run_bench_tiny():
     from pmtorch.bench import run_bench

@@ -28,7 +28,7 @@ def test_scan_equals_unrolled_loop():
     out = {}
     for scan in (False, True):
         model = build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 0))
-        loss, aux = clip_loss(model, batch, cfg, train=True, scan=scan)
+        loss, aux = clip_loss(model, batch, cfg, train=True, scan=scan, trim_last=False)
         stats = jax.tree.map(np.asarray, nnx.state(model, nnx.BatchStat))
         out[scan] = (float(loss), [float(v) for v in aux["frames"]],
                      jax.tree.map(np.asarray, aux["outputs"]), jax.tree.map(np.asarray, aux["memory"]),
