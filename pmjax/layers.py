@@ -25,10 +25,41 @@ class Frozen(nnx.Variable):
 
 
 def split_key(key, n: int) -> list:
-    """n independent keys, or n Nones when `key` is None (dropout off)."""
+    """n independent keys, or n Nones when `key` is None (dropout off).
+
+    A child is the pair (parent seed, salt): the salt is a Python int hashed from the
+    parent's salt and the child index, so splitting costs nothing at run time and adds no
+    HLO; `keep_mask` folds the salt into its counter hash as a constant. (jax.random.split
+    ran threefry, which XLA:CPU compiles into a 5-trip while loop per split: 95 loops and
+    ~1200 copies in a RealMotion train step.) `split_key_array` gives array seeds (one
+    fused hash) where keys must be stacked, as for lax.scan.
+    """
     if key is None:
         return [None] * n
-    return list(jax.random.split(key, n))
+    base, salt = key if isinstance(key, tuple) else (key, 0)
+    return [(base, _fmix32_int(_fmix32_int(salt ^ 0x5BD1E995) + j + 1)) for j in range(n)]
+
+
+def split_key_array(key, n: int):
+    """(n, 2) uint32 child seeds of `key` (a PRNG key, seed array or split_key child), hashed
+    from its words; None when key is None."""
+    if key is None:
+        return None
+    a, b = _key_words(key)
+    i = jax.lax.iota(jnp.uint32, n)
+    w0 = _fmix32(_fmix32(i * jnp.uint32(_GOLDEN) + a) ^ b)
+    w1 = _fmix32(_fmix32(w0 + b) ^ (i + jnp.uint32(_GOLDEN)))
+    return jnp.stack([w0, w1], 1)
+
+
+def _fmix32_int(h: int) -> int:
+    """_fmix32 on a Python int (static salts)."""
+    h &= 0xFFFFFFFF
+    h ^= h >> 16
+    h = (h * 0x85EBCA6B) & 0xFFFFFFFF
+    h ^= h >> 13
+    h = (h * 0xC2B2AE35) & 0xFFFFFFFF
+    return h ^ (h >> 16)
 
 
 _GOLDEN = 0x9E3779B9
@@ -44,7 +75,12 @@ def _fmix32(h):
 
 
 def _key_words(key):
-    """A PRNG key (typed, any impl, or a raw uint32 array) as two uint32 seed words."""
+    """A PRNG key (typed, any impl, or a raw uint32 array, or a split_key child) as two
+    uint32 seed words."""
+    if isinstance(key, tuple):
+        base, salt = key
+        a, b = _key_words(base)
+        return _fmix32(a ^ jnp.uint32(salt)), b
     if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
         key = jax.random.key_data(key)
     w = jnp.asarray(key).reshape(-1).astype(jnp.uint32)

@@ -12,6 +12,7 @@ from flax import nnx
 
 from pmcore.contract import frame as frame_of
 from pmcore.contract import model_arrays
+from pmjax.layers import split_key_array
 
 __all__ = ["smooth_l1", "best_mode", "frame_loss", "clip_loss"]
 
@@ -64,7 +65,8 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
     statistics are threaded through the scan and written back to `model`.
     """
     G = batch["x_valid"].shape[0]
-    keys = [None] * G if key is None else list(jax.random.split(key, G))
+    seeds = split_key_array(key, G)                       # (G, 2): stackable for the scan
+    keys = [None] * G if seeds is None else [seeds[g] for g in range(G)]
     if trim_last is None:
         trim_last = getattr(model, "llm", None) is not None
     end = G - 1 if trim_last and G > 1 else G             # frames 1..end-1 run in the middle
@@ -99,7 +101,7 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
             return (nnx.state(m, nnx.BatchStat), memory), (loss, p, out)
 
         xs = ({name: v[1:end] for name, v in model_arrays(batch).items()},
-              None if key is None else jnp.stack(keys[1:end]))
+              None if seeds is None else seeds[1:end])
         (stats, memory), (losses, p, outs) = jax.lax.scan(body, (stats, memory), xs)
         nnx.update(model, stats)
         total = total + losses.sum()

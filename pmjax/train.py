@@ -108,8 +108,9 @@ def _eval_step(graphdef, cfg: Config, state, batch):
         out = aux["outputs"]
     else:
         loss, mem, out = jnp.zeros(()), None, None
-        for g in range(batch["x_valid"].shape[0]):
-            out, mem = model({k: v[g] for k, v in batch.items()}, mem)
+        G = batch["x_valid"].shape[0]
+        for g in range(G):  # the last frame's memory is unused (as clip_loss's trim_last)
+            out, mem = model({k: v[g] for k, v in batch.items()}, mem, need_memory=g < G - 1)
     return {"y_hat": out["y_hat"], "pi": out["pi"], "loss": loss}
 
 

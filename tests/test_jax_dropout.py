@@ -64,3 +64,28 @@ def test_drop_path_is_per_sample():
     kept = per[:, 0] > 0
     assert _sigmas(kept.sum(), 4096, 0.7) < 5
     np.testing.assert_allclose(per[kept], 1 / 0.7, rtol=1e-6)
+
+
+@pytest.mark.parametrize("impl", ["threefry2x32", "rbg"])
+def test_split_key_children_are_independent(impl):
+    """split_key's salted children and split_key_array's seeds (no threefry): deterministic,
+    siblings, nested grandchildren and array seeds give masks with the keep rate and pairwise
+    joint rate q^2, and neither lowers to a while loop."""
+    from pmjax.layers import split_key, split_key_array
+
+    parent = jax.random.key(11, impl=impl)
+    kids = split_key(parent, 4)
+    grand = split_key(kids[0], 2) + split_key(kids[1], 2)
+    rows = split_key_array(parent, 3)
+    assert rows.shape == (3, 2) and len({tuple(r) for r in np.asarray(rows).tolist()}) == 3
+    keys = kids + grand + [rows[0], rows[1]] + split_key(rows[2], 2) + [parent]
+    p, q = 0.2, 0.8
+    masks = [np.asarray(keep_mask(k, (N,), p)) for k in keys]
+    np.testing.assert_array_equal(masks[2], np.asarray(keep_mask(split_key(parent, 4)[2], (N,), p)))
+    for i, a in enumerate(masks):
+        assert _sigmas(a.sum(), N, q) < 5
+        for b in masks[i + 1:]:
+            assert _sigmas((a & b).sum(), N, q * q) < 6
+    f = lambda k: (keep_mask(split_key(split_key(k, 3)[1], 2)[0], (8,), p), split_key_array(k, 4))
+    assert "while" not in jax.jit(f).lower(parent).as_text()
+    assert split_key(None, 3) == [None, None, None] and split_key_array(None, 2) is None
