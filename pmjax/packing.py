@@ -5,10 +5,10 @@ repeated K/V, optional bfloat16 weights stored once.
 on the real tokens (padded positions of the result are zero when packing):
 - pack_tokens: the real tokens of the whole batch are gathered into one (T, H) matrix, T the
   smallest of `pack_sizes(B * S)` that holds them, so the projections and the MLP (98 % of the
-  FLOPs) run on (nearly) real tokens only; attention
-  runs within each scene on the (B, S) grid (q, k, v put back on it: B S^2 score pairs, not
-  the T^2 of a segment mask). Shapes must be static under jit, so every size is a branch of
-  one `lax.switch`: a (B, S) grid compiles once, and only the chosen branch runs.
+  FLOPs) run on (nearly) real tokens only; attention runs within each scene on the (B, S)
+  grid (q, k, v put back on it: B S^2 score pairs, not the T^2 of a segment mask). Shapes
+  must be static under jit, so every size is a branch of one `lax.switch`: a (B, S) grid
+  compiles once, and only the chosen branch runs.
 - GQA: q is viewed as (B, S, Hkv, r, Dh) and scored against k (B, S, Hkv, Dh) by einsum;
   K/V are never repeated.
 - compute_dtype "bfloat16": matmul inputs in bfloat16 with float32 accumulation, the residual
