@@ -283,7 +283,8 @@ def test_jax_packed_and_padded_query_subset(layers):
 
 
 @pytest.mark.slow  # XLA compiles
-@pytest.mark.parametrize("pack", [True, False])
+# packed: eager and slow (14 s); the packed n_query path is test_jax_packed_and_padded_query_subset's
+@pytest.mark.parametrize("pack", [pytest.param(True, marks=pytest.mark.heavy), False])
 def test_jax_model_need_memory_false_same_heads(pack):
     """The pmjax twin of test_torch_model_need_memory_false_same_heads: need_memory=False
     gives the same heads, no memory, and the LLM's lane rows are not computed."""
@@ -306,6 +307,8 @@ def test_jax_model_need_memory_false_same_heads(pack):
     assert np.abs(llm[:, N:]).max() == 0 and np.abs(llm[:, :N]).max() > 0
 
 
+@pytest.mark.heavy  # 20 s eager; in CI the parity check's training part compares pmjax's
+# trimmed clip (losses, gradients) with pmtorch's, which trims too
 def test_jax_clip_loss_trim_last_same_losses():
     """clip_loss's trim_last (the last frame with need_memory=False, as pmtorch's clip_loss)
     gives the frame losses of the untrimmed clip (eager, tiny preset, dropout off; the

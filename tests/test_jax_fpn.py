@@ -22,7 +22,7 @@ def _full_fpn(enc, x):
     return enc.fpn_conv(lat[0])[:, -1]
 
 
-@pytest.mark.parametrize("T", [30, 50])
+@pytest.mark.parametrize("T", [30, pytest.param(50, marks=pytest.mark.heavy)])  # same code at both
 def test_trimmed_fpn_equals_full(T):
     cfg = load_config("tiny")
     enc = AgentEncoder(cfg.model, rngs=nnx.Rngs(0))
