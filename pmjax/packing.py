@@ -137,10 +137,11 @@ def _plan(kv_valid):
     return index, dest
 
 
-def _to_grid(a, dest, T, B, S):
-    """Packed rows a (T, C) -> the (B, S, C) grid, zero at padded positions."""
+def _to_grid(a, slots, T):
+    """Packed rows a (T, C) at `slots` (any int shape; >= T: padding) -> slots.shape + (C,),
+    zero at padded positions. slots = dest.reshape(B, S) gives the (B, S, C) grid."""
     rows = jnp.concatenate([a, jnp.zeros((1, a.shape[-1]), a.dtype)])
-    return rows[jnp.minimum(dest, T)].reshape(B, S, -1)
+    return rows[jnp.minimum(slots, T)]
 
 
 def _to_rows(g, idx):
@@ -161,7 +162,8 @@ def _packed(T, eps, heads, dtype, n_query, x, index, dest, kv_valid, weights, no
     B, S, H = x.shape
     idx = index[:T]                                                            # (T,)
     allowed = kv_valid[:, None, None, None, :]                                 # (B, 1, 1, 1, S)
-    grid = lambda a: _to_grid(a, dest, T, B, S)
+    slots = dest.reshape(B, S)
+    grid = lambda a: _to_grid(a, slots, T)
     h = _to_rows(x.astype(jnp.float32), idx)                                   # (T, H)
     last = len(weights) - 1
     for j, w in enumerate(weights):
@@ -169,9 +171,11 @@ def _packed(T, eps, heads, dtype, n_query, x, index, dest, kv_valid, weights, no
         k = grid(_dot(hn, w["k"], w["kb"], dtype)).reshape(B, S, Hkv, Dh)
         v = grid(_dot(hn, w["v"], w["vb"], dtype)).reshape(B, S, Hkv, Dh)
         if n_query is not None and j == last:
-            n = n_query
-            q = _dot(grid(hn)[:, :n], w["q"], w["qb"], dtype).reshape(B, n, Hkv, Hq // Hkv, Dh)
-            a = grid(h)[:, :n] + _dot(_scene_attention(q, k, v, allowed, dtype), w["o"], w["ob"], dtype)
+            n, agents = n_query, slots[:, :n_query]                              # (B, n)
+            q = _dot(_to_grid(hn, agents, T), w["q"], w["qb"], dtype)
+            q = q.reshape(B, n, Hkv, Hq // Hkv, Dh)
+            a = _to_grid(h, agents, T) + _dot(_scene_attention(q, k, v, allowed, dtype),
+                                              w["o"], w["ob"], dtype)
             a = a + _mlp(a, w, eps, dtype)                                      # (B, n, H)
             out = _rms(a, norm, eps) * kv_valid[:, :n, None]
             return _pad_queries(out, S)

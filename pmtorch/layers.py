@@ -20,7 +20,8 @@ def keep_mask(shape, p: float) -> torch.Tensor:
     raw generator bits: one 64-bit draw of torch's default generator gives four 16-bit lanes,
     of which the low 15 bits are compared with round(p * 2^15). Measured about 4x cheaper
     than `bernoulli_` (one generator call per entry); bernoulli_ masks were a third of a
-    RealMotion train step on CPU (`dropout` uses F.dropout on CUDA / NPU). Reproducible under torch.manual_seed like F.dropout (not the same masks)."""
+    RealMotion train step on CPU (`dropout` uses F.dropout on CUDA / NPU). Reproducible under
+    torch.manual_seed like F.dropout (not the same masks)."""
     n = 1
     for d in shape:
         n *= int(d)

@@ -8,12 +8,11 @@ same flags `parity check` uses by default (parity.check.FAST_COMPILE_FLAGS).
 
 import os
 
-TEST_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
-                  "--xla_llvm_disable_expensive_passes=true")
+import pytest
+
+from parity.check import FAST_COMPILE_FLAGS as TEST_XLA_FLAGS  # numpy-only import: JAX not loaded
 
 os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
-
-import pytest  # noqa: E402
 
 HEAVY = os.environ.get("PM_FULL") == "1" or os.environ.get("PM_PARITY_FULL") == "1"
 

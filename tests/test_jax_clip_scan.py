@@ -4,11 +4,6 @@ statistics, dropout off). Gradients of the two agreed to 3e-7 on the tiny preset
 (docs/PERFORMANCE.md, "pmjax step profile"); eager here, as a jitted gradient of both
 compiles for minutes."""
 
-import os
-
-os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true "
-                                   "--xla_backend_optimization_level=0")  # compile time
-
 import jax
 import numpy as np
 import pytest
