@@ -124,7 +124,10 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     threads: torch intra-op threads (default: every core of this process's CPU set).
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
+    from pmcore.malloc import tune_malloc
+
     cfg = pb.bench_config(cfg)
+    malloc = tune_malloc()
     threads = set_threads(threads)
     load0 = os.getloadavg()[0]
     t_start = time.time()
@@ -163,6 +166,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "loader_samples_per_s": loader["samples_per_s"],
         "loader_shapes": loader["shapes"],
         "framework": f"torch {torch.__version__}", "threads": threads,
+        "malloc": malloc,
         **pb.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
     }
     return report

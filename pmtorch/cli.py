@@ -278,6 +278,9 @@ def main(argv=None) -> int:
     from pmtorch.device import DeviceError
 
     args = build_parser().parse_args(argv)
+    from pmcore.malloc import tune_malloc
+
+    tune_malloc()  # freed tensors stay in the heap (pmcore/malloc.py); PM_MALLOC_TUNE=0: off
     if getattr(args, "threads", 0) > 0:
         import torch
 
