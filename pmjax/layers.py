@@ -203,10 +203,11 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
 class Conv1d(nnx.Module):
     """1-D convolution on (B, L, C) with nnx.Conv's leaves: kernel (K, I, O), bias (O,).
 
-    Stride 1: lax.conv_general_dilated (NWC / WIO). Other strides: im2col, the K shifted
-    slices concatenated to (B, L', K*I) and one matmul with the (K*I, O) kernel; on XLA:CPU
-    this beat both lax.conv and K separate shifted matmuls for the stride-2 downsampling
-    (docs/PERFORMANCE.md, "pmjax step profile"). torch Conv1d default init U(+-1/sqrt(I * K)).
+    im2col: the K shifted (strided) slices concatenated to (B, L', K*I) and one matmul with
+    the (K*I, O) kernel. On XLA:CPU this beat lax.conv_general_dilated (whose kernel- and
+    input-gradient convolutions were ~0.3 s of a RealMotion train step) and K separate
+    shifted matmuls (docs/PERFORMANCE.md, "pmjax step profile"). torch Conv1d default init
+    U(+-1/sqrt(I * K)).
     """
 
     def __init__(self, c_in: int, c_out: int, kernel: int = 3, *, stride: int = 1,
@@ -219,16 +220,11 @@ class Conv1d(nnx.Module):
     def __call__(self, x):
         K, s, p = self.kernel_size, self.stride, self.padding
         w = self.kernel[...]
-        hi = jax.lax.Precision.HIGHEST
-        if s == 1:
-            y = jax.lax.conv_general_dilated(x, w, (1,), [(p, p)], precision=hi,
-                                             dimension_numbers=("NWC", "WIO", "NWC"))
-        else:
-            out_len = (x.shape[1] + 2 * p - K) // s + 1
-            xp = jnp.pad(x, ((0, 0), (p, p), (0, 0)))
-            cols = jnp.concatenate([xp[:, k:k + s * (out_len - 1) + 1:s] for k in range(K)], -1)
-            y = jnp.einsum("nlc,co->nlo", cols, w.reshape(K * w.shape[1], w.shape[2]),
-                           precision=hi)                                  # (B, L', O)
+        out_len = (x.shape[1] + 2 * p - K) // s + 1
+        xp = jnp.pad(x, ((0, 0), (p, p), (0, 0)))
+        cols = jnp.concatenate([xp[:, k:k + s * (out_len - 1) + 1:s] for k in range(K)], -1)
+        y = jnp.einsum("nlc,co->nlo", cols, w.reshape(K * w.shape[1], w.shape[2]),
+                       precision=jax.lax.Precision.HIGHEST)                 # (B, L', O)
         return y + self.bias[...] if self.bias is not None else y
 
 

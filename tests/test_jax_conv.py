@@ -1,4 +1,4 @@
-"""pmjax.layers.Conv1d (lax.conv for stride 1, im2col otherwise) against torch's F.conv1d,
+"""pmjax.layers.Conv1d (im2col at every stride) against torch's F.conv1d,
 values and gradients, at the agent encoder's shapes."""
 
 import jax
