@@ -5,6 +5,7 @@ Shape letters: B batch (or any leading rows), Sq query tokens, Sk key tokens, C 
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -15,19 +16,25 @@ __all__ = ["dropout", "keep_mask", "drop_path", "Mlp", "Attention", "Block", "Ba
 _KEEP_BITS = 15  # dropout resolution on CPU: p is rounded to a multiple of 2^-15
 
 
+def _random_words(n: int) -> torch.Tensor:
+    """n random int64 words: numpy's SFC64 generator seeded by one draw of torch's default
+    generator (so masks follow torch.manual_seed). SFC64 fills ~3x faster than torch's CPU
+    `random_()` (mt19937), whose single-threaded fill was ~4 % of a PanguMotion train step."""
+    seed = int(torch.empty((), dtype=torch.int64).random_())
+    return torch.from_numpy(np.random.SFC64(seed).random_raw(n).view(np.int64))
+
+
 def keep_mask(shape, p: float) -> torch.Tensor:
     """Bool mask of `shape`, each entry False with probability p (independently), on CPU from
-    raw generator bits: one 64-bit draw of torch's default generator gives four 16-bit lanes,
-    of which the low 15 bits are compared with round(p * 2^15). Measured about 4x cheaper
-    than `bernoulli_` (one generator call per entry); bernoulli_ masks were a third of a
-    RealMotion train step on CPU (`dropout` uses F.dropout on CUDA / NPU). Reproducible under
-    torch.manual_seed like F.dropout (not the same masks)."""
+    raw generator bits: one 64-bit word gives four 16-bit lanes, of which the low 15 bits are
+    compared with round(p * 2^15). Measured about 4x cheaper than `bernoulli_` (one generator
+    call per entry); bernoulli_ masks were a third of a RealMotion train step on CPU
+    (`dropout` uses F.dropout on CUDA / NPU). Reproducible under torch.manual_seed like
+    F.dropout (not the same masks)."""
     n = 1
     for d in shape:
         n *= int(d)
-    # int64 random_() fills [0, 2^63): the top bit of every 4th 16-bit lane is always 0,
-    # so only the low 15 bits of each lane are used.
-    bits = torch.empty((n + 3) // 4, dtype=torch.int64).random_().view(torch.int16)[:n]
+    bits = _random_words((n + 3) // 4).view(torch.int16)[:n]
     threshold = round(p * (1 << _KEEP_BITS))
     return (bits.view(shape) & ((1 << _KEEP_BITS) - 1)) >= threshold
 

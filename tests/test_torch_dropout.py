@@ -51,3 +51,14 @@ def test_expected_value_preserved():
     torch.manual_seed(2)
     x = torch.full((1 << 18,), 3.0)
     assert abs(float(dropout(x, 0.4, True).mean()) - 3.0) < 0.03
+
+
+def test_consecutive_masks_independent():
+    """Each call seeds its own generator from torch's: two consecutive masks (and a mask
+    against itself shifted by one word) are independent, P(both kept) = (1-p)^2."""
+    torch.manual_seed(3)
+    n, p = 1 << 20, 0.3
+    a, b = keep_mask((n,), p).float(), keep_mask((n,), p).float()
+    tol = 5 * math.sqrt((1 - p) ** 2 / n)
+    assert abs(float((a * b).mean()) - (1 - p) ** 2) < tol
+    assert abs(float((a[4:] * a[:-4]).mean()) - (1 - p) ** 2) < tol
