@@ -14,9 +14,13 @@ and reports PanguMotion / RealMotion inference latency per twin (goal <= GOAL_LA
 
 Ratios (`twin_ratios`, constants in pmcore.bench): per twin,
     train_over_upstream = train_samples_per_s / torch fp32 matmul GFLOP/s / U,
-        U = UPSTREAM_TRAIN_PER_MATMUL = 2.29 / 201 (ANCHORS.md). The matmul is torch's of the same
-        run: the torch child's `matmul_gflops_per_s`, or (torch not run) one measured here after
-        the children (`torch_matmul_source` says which);
+        U = UPSTREAM_TRAIN_PER_MATMUL = 2.29 / 201 (ANCHORS.md). The matmul is torch's fp32
+        2048^3 matmul measured around that twin's own run: a short probe process right before
+        and right after it (`torch_matmul_probes`), their mean the twin's denominator
+        (`torch_matmul_by_twin`), because this VM's matmul reading drifts by tens of percent
+        within minutes and the twins run minutes apart. Without probes (they failed) the torch
+        child's `matmul_gflops_per_s`, or one measured here after the children
+        (`torch_matmul_source` says which);
     llm_over_matmul = llm_gflops_per_s / the same report's fp32 matmul_gflops_per_s, and
     llm_over_matmul_dtype against the matmul of the LLM compute dtype (the goal's reading);
     loader_over_train = loader_samples_per_s / train_samples_per_s.
@@ -36,9 +40,11 @@ from pathlib import Path
 from pmcore import bench as pb
 
 __all__ = ["TWINS", "BenchError", "add_bench_parser", "child_argv", "run_twin", "counterpart",
-           "twin_ratios", "run_parity_bench", "format_report", "main_bench"]
+           "twin_ratios", "torch_matmul_probe", "matmul_denominators", "run_parity_bench",
+           "format_report", "main_bench"]
 
 TWINS = ("jax", "torch")
+PROBE_SOURCE = "torch probes before and after each twin's run (their mean per twin)"
 _MODULES = {"jax": "pmjax.cli", "torch": "pmtorch.cli"}
 # Paper presets whose RealMotion counterpart is a preset (the "_i" ones are single-frame).
 _PAPER_PREFIXES = ("pangumotion", "llamamotion")
@@ -148,6 +154,29 @@ def _torch_matmul_here(n: int) -> float:
     return matmul_gflops(n)
 
 
+def torch_matmul_probe(n: int, timeout: float = 120.0) -> float | None:
+    """torch's fp32 n^3 matmul GFLOP/s in a fresh child process (every core, as the benches),
+    or None when the probe fails."""
+    code = ("import pmtorch, sys; from pmtorch.bench import matmul_gflops, set_threads; "
+            f"set_threads(); print(matmul_gflops({int(n)}))")
+    try:
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                           timeout=timeout)
+        return float(p.stdout.strip().splitlines()[-1]) if p.returncode == 0 else None
+    except (subprocess.TimeoutExpired, ValueError, IndexError):
+        return None
+
+
+def matmul_denominators(reports: dict, probes: dict, fallback: tuple) -> dict:
+    """{twin: (torch fp32 matmul GFLOP/s, source)}: the mean of the probes around the twin's
+    run when there are any, else `fallback` (value, source)."""
+    out = {}
+    for twin in reports:
+        vals = [v for v in probes.get(twin, []) if isinstance(v, (int, float)) and v > 0]
+        out[twin] = ((sum(vals) / len(vals), PROBE_SOURCE) if vals else fallback)
+    return out
+
+
 def _prepare_synthetic(cfgs, num: int, root: Path) -> dict:
     """{repr(data config): preprocessed folder} of `num` synthetic scenes, once per data config."""
     out = {}
@@ -185,6 +214,8 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
     merged = {"config": str(config), "set": sets, "batch": batch, "steps": steps,
               "source": data or (f"synthetic:{synthetic}" if synthetic else "anchor"),
               "quick": quick, "twins": {}, "errors": {}}
+    probes: dict[str, list] = {}                              # twin: [before, after]
+    mm_n = 512 if quick else 2048
     with tempfile.TemporaryDirectory(prefix="pm_parity_bench_") as tmp:
         folders = {}
         if synthetic and not data:
@@ -196,12 +227,17 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
                 d = folders.get(repr(load_config(c, s).data), data)
                 argv = child_argv(twin, c, s, batch, steps, d, quick, path)
                 print(f"parity bench: {twin} {kind} ({c}) ...", file=log, flush=True)
+                if kind == "model":
+                    probes[twin] = [torch_matmul_probe(mm_n)]
                 try:
                     rep = run_twin(argv, path, timeout)
                 except BenchError as e:
                     merged["errors"][f"{twin}/{kind}"] = str(e)
                     print(f"parity bench: error: {e}", file=log)
                     continue
+                finally:
+                    if kind == "model":
+                        probes[twin].append(torch_matmul_probe(mm_n))
                 target = merged["twins"] if kind == "model" else \
                     merged.setdefault("baseline", {"config": c, "set": s, "twins": {}})["twins"]
                 target[twin] = rep
@@ -216,9 +252,15 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
         mm, src = _torch_matmul_here(int(n)), f"parity bench process after the children ({n}^3)"
     else:
         mm, src = None, "none"
+    dens = matmul_denominators(reports, probes, (mm, src))
+    merged["torch_matmul_probes"] = probes
+    merged["torch_matmul_by_twin"] = {tw: v for tw, (v, _) in dens.items()}
+    if dens:   # the headline reading: the mean of the twins' denominators
+        mm = sum(v for v, _ in dens.values() if v) / max(1, sum(1 for v, _ in dens.values() if v))
+        src = "; ".join(sorted({s_ for _, s_ in dens.values()}))
     merged["torch_matmul_gflops_per_s"], merged["torch_matmul_source"] = mm, src
     base = merged.get("baseline", {}).get("twins", {})
-    merged["goals"] = {tw: twin_ratios(tw, r, mm, base.get(tw) if llm == "both" else None)
+    merged["goals"] = {tw: twin_ratios(tw, r, dens[tw][0], base.get(tw) if llm == "both" else None)
                        for tw, r in reports.items()}
     if "jax" in reports and "torch" in reports:
         merged["ratios"] = {k: _ratio(reports["jax"].get(k), reports["torch"].get(k))
@@ -261,8 +303,11 @@ def format_report(m: dict) -> str:
         bt = list(b["twins"])
         lines += ["", f"RealMotion counterpart: {b['config']} {' '.join(b['set'])}".rstrip()]
         lines += _table(b["twins"], bt, "jax" in bt and "torch" in bt)
-    lines += ["", f"goals (torch fp32 matmul {_fmt(m['torch_matmul_gflops_per_s'])} GFLOP/s, "
-                  f"{m['torch_matmul_source']}; U = {pb.UPSTREAM_TRAIN_PER_MATMUL:.4g})",
+    by = m.get("torch_matmul_by_twin") or {}
+    per = ", ".join(f"{t} {_fmt(v)}" for t, v in by.items())
+    lines += ["", f"goals (torch fp32 matmul {_fmt(m['torch_matmul_gflops_per_s'])} GFLOP/s"
+                  + (f" [{per}]" if per else "") + f", {m['torch_matmul_source']}; "
+                  f"U = {pb.UPSTREAM_TRAIN_PER_MATMUL:.4g})",
               f"{'ratio':26s}" + "".join(f"{t:>12s}" for t in m["goals"]) + f"{'goal':>12s}"]
     rows = [("train_over_upstream", "train_goal", ">="), ("llm_over_matmul", None, ""),
             ("llm_over_matmul_dtype", "llm_goal", ">="), ("loader_over_train", "loader_goal", ">="),

@@ -60,11 +60,15 @@ def test_parity_bench_both_twins(merged):
     for k in pb.BENCH_KEYS:
         want = None if k == "compile_s" else j[k] / t[k]   # torch compile_s is 0
         assert merged["ratios"][k] == want, k
-    mm = t["matmul_gflops_per_s"]
-    assert merged["torch_matmul_gflops_per_s"] == mm
+    # each twin's train ratio divides by the mean of the torch matmul probes around its run
+    probes, by = merged["torch_matmul_probes"], merged["torch_matmul_by_twin"]
+    assert merged["torch_matmul_source"] == parb.PROBE_SOURCE
     U = 2.29 / 201                                          # ANCHORS.md
     for twin, r in merged["twins"].items():
         g = merged["goals"][twin]
+        assert len(probes[twin]) == 2 and all(v > 0 for v in probes[twin])
+        mm = sum(probes[twin]) / 2
+        assert math.isclose(by[twin], mm)
         assert math.isclose(g["train_over_upstream"], r["train_samples_per_s"] / mm / U)
         assert math.isclose(g["llm_over_matmul"], r["llm_gflops_per_s"] / r["matmul_gflops_per_s"])
         assert math.isclose(g["loader_over_train"],
@@ -77,6 +81,21 @@ def test_parity_bench_both_twins(merged):
 
 
 # ------------------------------------------------------------------ no child processes
+def test_matmul_denominators_mean_of_probes_else_fallback():
+    reports = {"jax": {}, "torch": {}}
+    d = parb.matmul_denominators(reports, {"jax": [200.0, 300.0], "torch": [250.0, None]},
+                                 (222.0, "torch child (same run)"))
+    assert d == {"jax": (250.0, parb.PROBE_SOURCE), "torch": (250.0, parb.PROBE_SOURCE)}
+    # failed probes (None) or none run: the fallback reading
+    d = parb.matmul_denominators(reports, {"jax": [None, None]}, (222.0, "torch child (same run)"))
+    assert d == {"jax": (222.0, "torch child (same run)"), "torch": (222.0, "torch child (same run)")}
+
+
+def test_torch_matmul_probe_reads_a_rate():
+    v = parb.torch_matmul_probe(256)
+    assert v is not None and v > 0.1          # GFLOP/s of a 256^3 fp32 matmul, any machine
+
+
 def _report(**kw):
     r = {k: 1.0 for k in pb.BENCH_KEYS}
     r.update(compute_dtype="float32", matmul_bf16_gflops_per_s=400.0, **kw)
