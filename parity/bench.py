@@ -157,8 +157,7 @@ def _torch_matmul_here(n: int) -> float:
 def torch_matmul_probe(n: int, timeout: float = 120.0) -> float | None:
     """torch's fp32 n^3 matmul GFLOP/s in a fresh child process (every core, as the benches),
     or None when the probe fails."""
-    code = ("import pmtorch, sys; from pmtorch.bench import matmul_gflops, set_threads; "
-            f"set_threads(); print(matmul_gflops({int(n)}))")
+    code = f"from parity.bench import _torch_matmul_here; print(_torch_matmul_here({int(n)}))"
     try:
         p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                            timeout=timeout)
@@ -167,14 +166,27 @@ def torch_matmul_probe(n: int, timeout: float = 120.0) -> float | None:
         return None
 
 
-def matmul_denominators(reports: dict, probes: dict, fallback: tuple) -> dict:
+def matmul_denominators(reports: dict, probes: dict, fallback) -> dict:
     """{twin: (torch fp32 matmul GFLOP/s, source)}: the mean of the probes around the twin's
-    run when there are any, else `fallback` (value, source)."""
-    out = {}
+    run when there are any, else `fallback()` -> (value, source), called at most once."""
+    out, fb = {}, []
     for twin in reports:
         vals = [v for v in probes.get(twin, []) if isinstance(v, (int, float)) and v > 0]
-        out[twin] = ((sum(vals) / len(vals), PROBE_SOURCE) if vals else fallback)
+        if vals:
+            out[twin] = (sum(vals) / len(vals), PROBE_SOURCE)
+        else:
+            fb = fb or [fallback()]
+            out[twin] = fb[0]
     return out
+
+
+def _fallback_matmul(reports: dict, quick: bool) -> tuple:
+    """(GFLOP/s, source) without probes: the torch child's reading, else one measured here."""
+    t = reports.get("torch")
+    if t is not None:
+        return t.get("matmul_gflops_per_s"), "torch child (same run)"
+    n = next(iter(reports.values())).get("matmul_n", 512 if quick else 2048)
+    return _torch_matmul_here(int(n)), f"parity bench process after the children ({n}^3)"
 
 
 def _prepare_synthetic(cfgs, num: int, root: Path) -> dict:
@@ -244,21 +256,12 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
                 print(f"parity bench: {twin} {kind} done in {rep['process_wall_s']:.1f} s",
                       file=log, flush=True)
     reports = merged["twins"]
-    t = reports.get("torch")
-    if t is not None:
-        mm, src = t.get("matmul_gflops_per_s"), "torch child (same run)"
-    elif reports:
-        n = next(iter(reports.values())).get("matmul_n", 512 if quick else 2048)
-        mm, src = _torch_matmul_here(int(n)), f"parity bench process after the children ({n}^3)"
-    else:
-        mm, src = None, "none"
-    dens = matmul_denominators(reports, probes, (mm, src))
+    dens = matmul_denominators(reports, probes, lambda: _fallback_matmul(reports, quick))
     merged["torch_matmul_probes"] = probes
     merged["torch_matmul_by_twin"] = {tw: v for tw, (v, _) in dens.items()}
-    if dens:   # the headline reading: the mean of the twins' denominators
-        mm = sum(v for v, _ in dens.values() if v) / max(1, sum(1 for v, _ in dens.values() if v))
-        src = "; ".join(sorted({s_ for _, s_ in dens.values()}))
-    merged["torch_matmul_gflops_per_s"], merged["torch_matmul_source"] = mm, src
+    vals = [v for v, _ in dens.values() if v]          # the headline: the twins' mean
+    merged["torch_matmul_gflops_per_s"] = sum(vals) / len(vals) if vals else None
+    merged["torch_matmul_source"] = "; ".join(sorted({src for _, src in dens.values()})) or "none"
     base = merged.get("baseline", {}).get("twins", {})
     merged["goals"] = {tw: twin_ratios(tw, r, dens[tw][0], base.get(tw) if llm == "both" else None)
                        for tw, r in reports.items()}

@@ -41,27 +41,26 @@ def tune_malloc() -> str:
     (...)", "off (PM_MALLOC_TUNE=0)", "skipped: <why>" (not Linux, no glibc mallopt) or
     "partial: ..." (a setting refused)."""
     global _status
-    if _status is not None:
-        return _status
+    if _status is None:
+        _status = _apply()
+    return _status
+
+
+def _apply() -> str:
     if os.environ.get("PM_MALLOC_TUNE", "1").strip() == "0":
-        _status = "off (PM_MALLOC_TUNE=0)"
-        return _status
+        return "off (PM_MALLOC_TUNE=0)"
     if not sys.platform.startswith("linux"):
-        _status = f"skipped: not Linux ({sys.platform})"
-        return _status
+        return f"skipped: not Linux ({sys.platform})"
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
         mallopt = libc.mallopt
         libc.gnu_get_libc_version  # glibc only: musl's mallopt ignores these parameters
     except (OSError, AttributeError) as e:
-        _status = f"skipped: no glibc mallopt ({e})"
-        return _status
+        return f"skipped: no glibc mallopt ({e})"
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
     refused = [name for param, value, name in MALLOC_SETTINGS if mallopt(param, value) != 1]
     if refused:
-        _status = f"partial: mallopt refused {', '.join(refused)}"
-    else:
-        _status = "tuned (" + ", ".join(f"{name}={value >> 20} MB"
-                                        for _, value, name in MALLOC_SETTINGS) + ")"
-    return _status
+        return f"partial: mallopt refused {', '.join(refused)}"
+    return "tuned (" + ", ".join(f"{name}={value >> 20} MB"
+                                 for _, value, name in MALLOC_SETTINGS) + ")"

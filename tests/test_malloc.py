@@ -34,7 +34,7 @@ def _probe(tune: bool, env_extra=None) -> tuple[str, int]:
 
 
 def test_tuned_heap_reuses_freed_pages():
-    status, untuned = _probe(False)
+    _, untuned = _probe(False)
     assert untuned > 5000, f"glibc's defaults were expected to trim the heap ({untuned} faults)"
     status, tuned = _probe(True)
     if status.startswith("skipped"):

@@ -84,11 +84,14 @@ def test_parity_bench_both_twins(merged):
 def test_matmul_denominators_mean_of_probes_else_fallback():
     reports = {"jax": {}, "torch": {}}
     d = parb.matmul_denominators(reports, {"jax": [200.0, 300.0], "torch": [250.0, None]},
-                                 (222.0, "torch child (same run)"))
+                                 lambda: (222.0, "torch child (same run)"))
     assert d == {"jax": (250.0, parb.PROBE_SOURCE), "torch": (250.0, parb.PROBE_SOURCE)}
     # failed probes (None) or none run: the fallback reading
-    d = parb.matmul_denominators(reports, {"jax": [None, None]}, (222.0, "torch child (same run)"))
+    calls = []
+    d = parb.matmul_denominators(reports, {"jax": [None, None]},
+                                 lambda: calls.append(1) or (222.0, "torch child (same run)"))
     assert d == {"jax": (222.0, "torch child (same run)"), "torch": (222.0, "torch child (same run)")}
+    assert calls == [1]                       # the fallback is measured once, only when needed
 
 
 def test_torch_matmul_probe_reads_a_rate():
