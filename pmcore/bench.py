@@ -10,8 +10,10 @@ S = N + M tokens, H LLM hidden, I LLM intermediate, Dh head dim.
 
 from __future__ import annotations
 
+import atexit
 import os
 import resource
+import shutil
 import statistics
 import tempfile
 import time
@@ -131,16 +133,24 @@ class CycledDataset:
         return self.dataset[self.order[i % len(self.order)]]
 
 
+def scratch_dir(prefix: str) -> Path:
+    """A new temporary folder that is removed when the process exits (the datasets read from
+    it lazily, so it must outlive the call that made it)."""
+    path = Path(tempfile.mkdtemp(prefix=prefix))
+    atexit.register(shutil.rmtree, path, ignore_errors=True)
+    return path
+
+
 def anchor_dataset(cfg, length: int = 160, root: str | Path | None = None,
                    out_dir: str | Path | None = None) -> CycledDataset:
-    """The three anchor scenarios preprocessed to .npz (a temporary folder by default) and read
+    """The three anchor scenarios preprocessed to .npz (by default in a scratch_dir) and read
     back through SceneDataset, cycled in ANCHOR_ORDER to `length` items (for loader timing)."""
     from .dataset import SceneDataset
     from .preprocess import preprocess
 
     data = getattr(cfg, "data", cfg)
     src = Path(root) if root is not None else SHARED_SAMPLES
-    work = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="pm_anchor_"))
+    work = Path(out_dir) if out_dir is not None else scratch_dir("pm_anchor_")
     raw = work / "raw"
     raw.mkdir(parents=True, exist_ok=True)
     for sid, _ in ANCHOR_IDS:
@@ -275,14 +285,14 @@ def select_batch(cfg, batch: int, data=None, synthetic=None) -> tuple[dict, obje
 def synthetic_dataset(cfg, num: int, out_dir: str | Path | None = None, seed: int = 0):
     """`num` synthetic AV2 scenes written (pmcore.synthetic), preprocessed, as a SceneDataset.
 
-    out_dir: where to put them (default: a new temporary folder, kept for the process).
+    out_dir: where to put them (default: a new temporary folder, removed when the process exits).
     """
     from .dataset import SceneDataset
     from .preprocess import preprocess
     from .synthetic import write_synthetic
 
     data = getattr(cfg, "data", cfg)
-    root = Path(out_dir) if out_dir is not None else Path(tempfile.mkdtemp(prefix="pm_bench_"))
+    root = Path(out_dir) if out_dir is not None else scratch_dir("pm_bench_")
     write_synthetic(root / "raw", num, seed=seed, split="train")
     preprocess(root / "raw", root / "npz", workers=1, cfg=data, progress=False)
     return SceneDataset(root / "npz", data)

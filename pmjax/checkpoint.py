@@ -11,7 +11,6 @@ llm_identity). The frozen block is recorded by identity only (sha256 of the weig
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax

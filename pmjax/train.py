@@ -204,7 +204,7 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
 
     from pmjax.optim import lr_at_epoch
 
-    cfg, t = trainer.cfg, trainer.cfg.train
+    t = trainer.cfg.train
     log = JsonlLog(Path(out_dir) / "metrics.jsonl")
     # "rbg" keys: the dropout masks of the train step compile about 3x faster on CPU than with
     # the default threefry (pmjax bench --prng rbg); the stream is still a pure function of the seed.

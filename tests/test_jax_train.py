@@ -18,7 +18,6 @@ from pmcore.llm_weights import random_llm_weights
 from pmjax.layers import Frozen
 from pmjax.model import PanguMotion, build_model
 from pmjax.optim import decay_group_sizes, decay_mask
-from pmjax.testing import random_batch
 from pmjax.train import Trainer
 
 ROOT = Path(__file__).resolve().parents[1]

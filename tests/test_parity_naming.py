@@ -4,7 +4,6 @@ The round trips of every preset are in test_parity_presets.py."""
 
 import warnings
 
-import numpy as np
 import pytest
 import torch
 

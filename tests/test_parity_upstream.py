@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from parity import naming, twins, upstream
+from parity import twins, upstream
 from pmcore.config import load_config
 
 UP = Path(__file__).resolve().parents[2] / "shared" / "data" / "upstream"
