@@ -129,7 +129,9 @@ def main(argv: list[str] | None = None) -> int:
 
             return main_bench(args)
         from parity import check
+        from pmjax.host import tune_host
 
+        tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
         return check.main_check(args)
     except (SourceError, ConfigError, LLMWeightsError, ValueError) as e:
         print(f"parity: error: {e}", file=sys.stderr)

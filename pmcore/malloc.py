@@ -1,17 +1,24 @@
-"""glibc malloc settings for eager CPU training (pmtorch).
+"""glibc malloc settings for CPU training: freed memory stays in the process.
 
 An eager torch train step allocates and frees hundreds of MB of short-lived tensors (a
-PanguMotion step on the anchor batch: 52 M dropout-mask entries alone). glibc's defaults give
-freed memory at the top of the heap back to the kernel (trim threshold at most 64 MB, top pad
-128 KB), so the next step faults the same pages in again, zero-filled: about 6 s of system
-time over a short pmtorch bench, and about 10 % of the step (docs/PERFORMANCE.md, item 9).
+PanguMotion step on the anchor batch: 52 M dropout-mask entries alone), and an XLA:CPU
+program allocates its whole temporary buffer (1.8 GB for the pmjax RealMotion train step on
+the anchor batch, 2.3 GB for PanguMotion) at every call and frees it at the end. glibc's
+defaults give such memory back to the kernel (blocks of 128 KB to 32 MB and more are mmap'ed
+and unmapped on free, the heap top is trimmed), so the next step faults the same pages in
+again, zero-filled: about 6 s of system time over a short pmtorch bench (docs/PERFORMANCE.md,
+item 9), 435 000 page faults and 1.15 s of system time per pmjax RealMotion step (item 12).
 
-`tune_malloc()` raises the trim threshold and the top pad and fixes the mmap threshold at
-its 32 MB maximum, through `mallopt`, so that freed memory stays in the process and is
-reused. Process-wide and idempotent; the CLIs (`pmtorch train / eval / predict / bench`)
-call it first. Peak RSS is unchanged (the memory is reused, not added); the process keeps
-it until it exits. `PM_MALLOC_TUNE=0` turns it off. pmjax does not call it: XLA's CPU
-buffers did not get faster with it (measured).
+`tune_malloc()` sets, through `mallopt`: no mmap'ed blocks in the main arena (M_MMAP_MAX 0:
+every block comes from the heap, whatever its size), no trimming of the heap top
+(M_TRIM_THRESHOLD -1) and heap growth in 256 MB steps, so that freed memory is reused by the
+next step. Peak RSS is unchanged (the memory is reused, not added); the process keeps it
+until it exits. Process-wide and idempotent; the CLIs of both twins (`train / eval / predict
+/ bench`) call it first. `PM_MALLOC_TUNE=0` turns it off.
+
+glibc's other arenas (those of threads other than the first) still map blocks of more than
+64 MB and unmap them on free; XLA runs a program on a worker thread unless CPU async dispatch
+is off, which `pmjax.host.tune_host()` does for that reason.
 """
 
 from __future__ import annotations
@@ -24,14 +31,14 @@ import sys
 __all__ = ["tune_malloc", "MALLOC_SETTINGS"]
 
 # mallopt parameter numbers of glibc's malloc.h
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX = -1, -2, -4
 
-# (parameter, value, name): mmap at 32 MB (glibc's maximum for this parameter on 64-bit, so
-# that blocks of up to 32 MB come from the heap), never trim below 1 GB of free top, grow the
-# heap in 256 MB steps.
-MALLOC_SETTINGS = ((_M_MMAP_THRESHOLD, 32 << 20, "M_MMAP_THRESHOLD"),
-                   (_M_TRIM_THRESHOLD, 1 << 30, "M_TRIM_THRESHOLD"),
-                   (_M_TOP_PAD, 256 << 20, "M_TOP_PAD"))
+# (parameter, value, name, shown as): no mmap'ed blocks (the mmap threshold cannot go above
+# 32 MB on 64-bit, and XLA's temporary buffers are GBs), never trim the heap top (-1 is
+# glibc's "disable trimming"), grow the heap in 256 MB steps.
+MALLOC_SETTINGS = ((_M_MMAP_MAX, 0, "M_MMAP_MAX", "0"),
+                   (_M_TRIM_THRESHOLD, -1, "M_TRIM_THRESHOLD", "never"),
+                   (_M_TOP_PAD, 256 << 20, "M_TOP_PAD", "256 MB"))
 
 _status: str | None = None
 
@@ -59,8 +66,7 @@ def _apply() -> str:
         return f"skipped: no glibc mallopt ({e})"
     mallopt.argtypes = [ctypes.c_int, ctypes.c_int]
     mallopt.restype = ctypes.c_int
-    refused = [name for param, value, name in MALLOC_SETTINGS if mallopt(param, value) != 1]
+    refused = [name for param, value, name, _ in MALLOC_SETTINGS if mallopt(param, value) != 1]
     if refused:
         return f"partial: mallopt refused {', '.join(refused)}"
-    return "tuned (" + ", ".join(f"{name}={value >> 20} MB"
-                                 for _, value, name in MALLOC_SETTINGS) + ")"
+    return "tuned (" + ", ".join(f"{name}={shown}" for _, _, name, shown in MALLOC_SETTINGS) + ")"

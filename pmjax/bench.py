@@ -181,6 +181,9 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     the default threefry; None: JAX's default, as `pmjax train` uses).
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
+    from .host import tune_host
+
+    host = tune_host()   # the CLI called it first; a library caller gets what is still possible
     cfg = pb.bench_config(cfg)
     load0 = os.getloadavg()[0]
     t_start = time.time()
@@ -221,6 +224,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "loader_shapes": loader["shapes"],
         "prng_impl": prng_impl or str(jax.config.jax_default_prng_impl),
         "framework": f"jax {jax.__version__}", "devices": [str(d) for d in jax.devices()],
+        **host,
         **pb.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
     }
     return report

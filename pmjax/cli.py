@@ -229,6 +229,8 @@ def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     if args.cmd != "info":
         from pmjax.compile_cache import enable_compile_cache
+        from pmjax.host import tune_host
+        tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
         enable_compile_cache(args.compile_cache)
     if args.cmd == "bench":
         from pmcore.bench import bench_cli

@@ -351,6 +351,9 @@ def test_jax_run_bench_tiny():
     # rbg dropout keys: the train step compiles ~3x faster than with threefry (same shapes)
     r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True, prng_impl="rbg")
     _check_report(r, compiled=True)
+    # in-process after other tests: JAX is initialised, so only the malloc part can apply
+    assert r["cpu_async_dispatch"].startswith(("off (tuned)", "on (")), r["cpu_async_dispatch"]
+    assert r["malloc"].startswith(("tuned", "off", "skipped", "partial")), r["malloc"]
 
 
 @pytest.mark.slow  # XLA compiles

@@ -1,5 +1,6 @@
 """pmcore.malloc: freed memory stays in the process, so a second round of the same
-allocations faults no pages in (glibc's defaults give it back to the kernel)."""
+allocations faults no pages in, blocks larger than the heap's spare top too (glibc's defaults
+give freed memory back to the kernel)."""
 
 import os
 import subprocess
@@ -13,11 +14,13 @@ _PROBE = r"""
 import resource, sys
 import numpy as np
 from pmcore.malloc import tune_malloc
+np._core.multiarray._set_madvise_hugepage(False)   # count 4 KB pages
 status = tune_malloc() if sys.argv[1] == "1" else "untouched"
+big = sys.argv[2] == "big"
 def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-def one_round():  # 12 blocks of 3 MB, written, then all freed
-    blocks = [np.ones(3 << 18, np.float32) for _ in range(12)]
+def one_round():  # 12 blocks of 3 MB (or one of 384 MB), written, then all freed
+    blocks = [np.ones(96 << 20, np.float32)] if big else [np.ones(3 << 18, np.float32) for _ in range(12)]
     del blocks
 one_round()
 f0 = faults()
@@ -26,9 +29,9 @@ print(status); print(faults() - f0)
 """
 
 
-def _probe(tune: bool, env_extra=None) -> tuple[str, int]:
+def _probe(tune: bool, env_extra=None, big: bool = False) -> tuple[str, int]:
     env = dict(os.environ, **(env_extra or {}))
-    out = subprocess.run([sys.executable, "-c", _PROBE, "1" if tune else "0"], env=env,
+    out = subprocess.run([sys.executable, "-c", _PROBE, "1" if tune else "0", "big" if big else "small"], env=env,
                          capture_output=True, text=True, check=True).stdout.split("\n")
     return out[0], int(out[1])
 
@@ -39,9 +42,20 @@ def test_tuned_heap_reuses_freed_pages():
     status, tuned = _probe(True)
     if status.startswith("skipped"):
         pytest.skip(status)
-    assert status.startswith("tuned (M_MMAP_THRESHOLD=32 MB"), status
+    assert status == "tuned (M_MMAP_MAX=0, M_TRIM_THRESHOLD=never, M_TOP_PAD=256 MB)", status
     # 2 rounds x 36 MB = ~18000 pages without tuning; the tuned heap reuses every page
     assert tuned < untuned / 20, (tuned, untuned)
+
+
+def test_tuned_heap_reuses_a_block_larger_than_its_spare_top():
+    # 384 MB (an XLA:CPU program's temporary buffer is GBs): more than the 256 MB top pad, so
+    # glibc maps it whenever mmap is allowed, and unmaps it on free; 2 rounds = ~196000 pages
+    _, untuned = _probe(False, big=True)
+    assert untuned > 150_000, untuned
+    status, tuned = _probe(True, big=True)
+    if status.startswith("skipped"):
+        pytest.skip(status)
+    assert tuned < untuned / 100, (tuned, untuned)
 
 
 def test_opt_out_leaves_glibc_defaults():

@@ -1,0 +1,59 @@
+"""Host settings for XLA:CPU runs: the program's temporary buffer is reused, not re-faulted.
+
+XLA:CPU allocates a compiled program's whole temporary buffer (1.8 GB for the RealMotion
+train step on the anchor batch, 2.3 GB for PanguMotion) with malloc at every call and frees it
+at the end. glibc maps a block that large and unmaps it on free, so every step faulted about
+435 000 (RealMotion) / 573 000 (PanguMotion) zero-filled pages in again: 1.15-1.4 s of system
+time per step, 15-25 % of the step on the 2-vCPU machine (docs/PERFORMANCE.md, item 12).
+
+`tune_host()` does two things, before the first JAX computation:
+1. `pmcore.malloc.tune_malloc()`: blocks of any size come from the heap, which is never
+   trimmed, so a freed buffer stays mapped and the next call reuses its pages;
+2. turns off JAX's CPU async dispatch (`jax_cpu_enable_async_dispatch`): a program then runs on
+   the calling thread, whose allocations use glibc's main arena (the others still map blocks
+   of more than 64 MB). The caller blocks until the step is done; the training loops read
+   each step's loss anyway, and BatchLoader prefetches on its own thread. Programs over
+   several devices (data parallel) are dispatched as before.
+
+The dispatch setting only takes effect if no JAX backend has been initialised yet, so the
+CLIs call this first; a library user calls it before touching JAX arrays. `PM_MALLOC_TUNE=0`
+turns both off. Accelerator programs are unaffected (their buffers live on the device).
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+
+__all__ = ["tune_host"]
+
+_status: dict | None = None
+
+
+def tune_host() -> dict:
+    """Applies the settings once per process; returns {"malloc": ..., "cpu_async_dispatch": ...}
+    (what pmcore.malloc reported; "off (tuned)", "on (PM_MALLOC_TUNE=0)" or "on (a JAX backend
+    was initialised before tune_host)")."""
+    global _status
+    if _status is None:
+        from pmcore.malloc import tune_malloc
+
+        malloc = tune_malloc()
+        if os.environ.get("PM_MALLOC_TUNE", "1").strip() == "0":
+            dispatch = "on (PM_MALLOC_TUNE=0)"
+        elif _backends_initialized():
+            dispatch = "on (a JAX backend was initialised before tune_host)"
+        else:
+            jax.config.update("jax_cpu_enable_async_dispatch", False)
+            dispatch = "off (tuned)"
+        _status = {"malloc": malloc, "cpu_async_dispatch": dispatch}
+    return dict(_status)
+
+
+def _backends_initialized() -> bool:
+    try:
+        from jax._src import xla_bridge
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):   # private API moved: assume the worst, change nothing
+        return True
