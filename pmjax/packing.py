@@ -9,6 +9,13 @@ on the real tokens (padded positions of the result are zero when packing):
   grid (q, k, v put back on it: B S^2 score pairs, not the T^2 of a segment mask). Shapes
   must be static under jit, so every size is a branch of one `lax.switch`: a (B, S) grid
   compiles once, and only the chosen branch runs.
+- its own VJP (`_switch`): autodiff of a `lax.switch` makes every branch return the residuals
+  of all branches (the others zero-filled), 4 sets for 4 sizes; the forward here returns one
+  set in shapes all branches share, and the input gradient is a second switch over a
+  hand-written backward (`_packed_grad`; the frozen weights get none). On the anchor batch's
+  frame (B = 8, S = 112, 664 real tokens, Pangu layer) fwd + input gradient needs 169 MB of
+  XLA temporary buffer instead of 432 MB, at the same speed (pmjax bench: peak RSS about
+  550 MB lower).
 - GQA: q is viewed as (B, S, Hkv, r, Dh) and scored against k (B, S, Hkv, Dh) by einsum;
   K/V are never repeated.
 - compute_dtype "bfloat16": matmul inputs in bfloat16 with float32 accumulation, the residual
@@ -150,21 +157,31 @@ def _to_rows(g, idx):
     return jnp.concatenate([g.reshape(B * S, C), jnp.zeros((1, C), g.dtype)])[idx]
 
 
-def _packed(T, eps, heads, dtype, n_query, x, index, dest, kv_valid, weights, norm):
-    """One branch: the first T slots of the plan (all real tokens fit); returns (B, S, H).
+def _pad_rows(a, rows):
+    """(T, ...) -> (rows, ...) with zero rows T.. (a residual in the shape every branch shares)."""
+    T = a.shape[0]
+    return a if T == rows else jnp.concatenate([a, jnp.zeros((rows - T,) + a.shape[1:], a.dtype)])
+
+
+def _packed(T, static, x, index, dest, kv_valid, weights, norm):
+    """One branch: the first T slots of the plan (all real tokens fit). Returns ((B, S, H), res):
+    res the residuals of the input gradient (`_packed_grad`), row arrays padded to B * S rows
+    so that every branch returns the same shapes (the primal call drops them unused).
 
     Projections and the MLP run on the T packed rows; attention runs per scene on the (B, S)
     grid (q, k, v put back on the grid: B S^2 score pairs, not the T^2 of a segment mask).
     n_query: the last layer computes only the first n_query tokens of each scene as queries
     (the agents; every real token stays a key), on the (B, n_query) grid; other rows are zero.
     """
-    Hq, Hkv, Dh = heads
+    eps, (Hq, Hkv, Dh), dtype, n_query = static
     B, S, H = x.shape
     idx = index[:T]                                                            # (T,)
     allowed = kv_valid[:, None, None, None, :]                                 # (B, 1, 1, 1, S)
     slots = dest.reshape(B, S)
     grid = lambda a: _to_grid(a, slots, T)
+    rows = lambda a: _pad_rows(a, B * S)
     h = _to_rows(x.astype(jnp.float32), idx)                                   # (T, H)
+    res = []
     last = len(weights) - 1
     for j, w in enumerate(weights):
         hn = _rms(h, w["in_norm"], eps)
@@ -176,14 +193,109 @@ def _packed(T, eps, heads, dtype, n_query, x, index, dest, kv_valid, weights, no
             q = q.reshape(B, n, Hkv, Hq // Hkv, Dh)
             a = _to_grid(h, agents, T) + _dot(_scene_attention(q, k, v, allowed, dtype),
                                               w["o"], w["ob"], dtype)
-            a = a + _mlp(a, w, eps, dtype)                                      # (B, n, H)
-            out = _rms(a, norm, eps) * kv_valid[:, :n, None]
-            return _pad_queries(out, S)
+            g = _rms(a, w["post_norm"], eps)
+            up_in = (_dot(g, w["gate"], None, dtype), _dot(g, w["up"], None, dtype))
+            a2 = a + _dot(jax.nn.silu(up_in[0]) * up_in[1], w["down"], None, dtype)  # (B, n, H)
+            out = _rms(a2, norm, eps) * kv_valid[:, :n, None]
+            res.append(dict(h=rows(h), q=q, k=k, v=v, h1=a, gate=up_in[0], up=up_in[1], h2=a2))
+            return _pad_queries(out, S), res
         q = grid(_dot(hn, w["q"], w["qb"], dtype)).reshape(B, S, Hkv, Hq // Hkv, Dh)
         o = _to_rows(_scene_attention(q, k, v, allowed, dtype), idx)            # (T, Hq*Dh)
-        h = h + _dot(o, w["o"], w["ob"], dtype)
-        h = h + _mlp(h, w, eps, dtype)
-    return grid(_rms(h, norm, eps))
+        h1 = h + _dot(o, w["o"], w["ob"], dtype)
+        g = _rms(h1, w["post_norm"], eps)
+        gate, up = _dot(g, w["gate"], None, dtype), _dot(g, w["up"], None, dtype)
+        res.append(dict(h=rows(h), q=q, k=k, v=v, h1=rows(h1), gate=rows(gate), up=rows(up)))
+        h = h1 + _dot(jax.nn.silu(gate) * up, w["down"], None, dtype)
+    res.append(dict(h=rows(h)))
+    return grid(_rms(h, norm, eps)), res
+
+
+def _dot_t(dy, w, dtype):
+    """The input gradient of `_dot(x, w, ...)`: dy (..., out) w^T -> (..., in), float32."""
+    return jnp.einsum("...o,io->...i", dy.astype(dtype), w.astype(dtype),
+                      preferred_element_type=jnp.float32)
+
+
+def _rms_t(x, w, eps, dy):
+    return jax.vjp(lambda x: _rms(x, w, eps), x)[1](dy)[0]
+
+
+def _mlp_t(h1, gate, up, w, eps, dtype, dy):
+    """d/d h1 of _mlp(h1) (without the residual), from the saved gate and up projections."""
+    dm = _dot_t(dy, w["down"], dtype)
+    sig = jax.nn.sigmoid(gate)
+    d_gate = dm * up * sig * (1.0 + gate * (1.0 - sig))                         # silu'
+    d_up = dm * gate * sig                                                      # silu(gate)
+    dg = _dot_t(d_gate, w["gate"], dtype) + _dot_t(d_up, w["up"], dtype)
+    return _rms_t(h1, w["post_norm"], eps, dg)
+
+
+def _packed_grad(T, static, res, index, dest, kv_valid, weights, norm, d_out):
+    """The input gradient of one `_packed` branch: d_out (B, S, H) -> dx (B, S, H), from the
+    residuals, by hand (the frozen weights get none). to_rows and to_grid are each other's
+    transpose on the real tokens (a bijection between grid slots and packed rows)."""
+    eps, (Hq, Hkv, Dh), dtype, n_query = static
+    B, S, H = d_out.shape
+    idx = index[:T]
+    allowed = kv_valid[:, None, None, None, :]
+    slots = dest.reshape(B, S)
+    grid = lambda a: _to_grid(a, slots, T)
+    cut = lambda a: a[:T]
+    att = lambda q, k, v: _scene_attention(q, k, v, allowed, dtype)
+    last = len(weights) - 1
+    if n_query is not None:
+        n, agents = n_query, slots[:, :n_query]
+        r, w = res[last], weights[last]
+        h = cut(r["h"])
+        d_a2 = _rms_t(r["h2"], norm, eps, d_out[:, :n] * kv_valid[:, :n, None])
+        d_a = d_a2 + _mlp_t(r["h1"], r["gate"], r["up"], w, eps, dtype, d_a2)   # (B, n, H)
+        dq, dk, dv = jax.vjp(att, r["q"], r["k"], r["v"])[1](_dot_t(d_a, w["o"], dtype))
+        gather = lambda a: jax.vjp(lambda t: _to_grid(t, agents, T), a)[1]     # (B, n) <- rows
+        d_hn = gather(h)(_dot_t(dq.reshape(B, n, Hq * Dh), w["q"], dtype))[0]
+        d_hn = d_hn + (_dot_t(_to_rows(dk.reshape(B, S, Hkv * Dh), idx), w["k"], dtype)
+                       + _dot_t(_to_rows(dv.reshape(B, S, Hkv * Dh), idx), w["v"], dtype))
+        d_h = gather(h)(d_a)[0] + _rms_t(h, w["in_norm"], eps, d_hn)
+        layers = range(last - 1, -1, -1)
+    else:
+        d_h = _rms_t(cut(res[-1]["h"]), norm, eps, _to_rows(d_out, idx))
+        layers = range(last, -1, -1)
+    for j in layers:
+        r, w = res[j], weights[j]
+        h, h1 = cut(r["h"]), cut(r["h1"])
+        d_h1 = d_h + _mlp_t(h1, cut(r["gate"]), cut(r["up"]), w, eps, dtype, d_h)
+        d_o = grid(_dot_t(d_h1, w["o"], dtype))                                 # (B, S, Hq*Dh)
+        dq, dk, dv = jax.vjp(att, r["q"], r["k"], r["v"])[1](d_o)
+        d_hn = (_dot_t(_to_rows(dq.reshape(B, S, Hq * Dh), idx), w["q"], dtype)       # (T, H)
+                + _dot_t(_to_rows(dk.reshape(B, S, Hkv * Dh), idx), w["k"], dtype)
+                + _dot_t(_to_rows(dv.reshape(B, S, Hkv * Dh), idx), w["v"], dtype))
+        d_h = d_h1 + _rms_t(h, w["in_norm"], eps, d_hn)
+    return grid(d_h)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _switch(sizes, static, branch, x, index, dest, kv_valid, weights, norm):
+    """The packed forward, one `lax.switch` branch per size. Its own VJP: autodiff of a switch
+    returns every branch's residuals from whichever branch runs (the others zero-filled: 4x the
+    memory and a zero fill per call), so the forward returns one shared set (`_packed`) and the
+    backward is a second switch over `_packed_grad`."""
+    fns = [lambda *a, T=T: _packed(T, static, *a)[0] for T in sizes]
+    return jax.lax.switch(branch, fns, x, index, dest, kv_valid, weights, norm)
+
+
+def _switch_fwd(sizes, static, branch, x, index, dest, kv_valid, weights, norm):
+    fns = [functools.partial(_packed, T, static) for T in sizes]
+    out, res = jax.lax.switch(branch, fns, x, index, dest, kv_valid, weights, norm)
+    return out, (branch, res, index, dest, kv_valid, weights, norm)
+
+
+def _switch_bwd(sizes, static, saved, d_out):
+    branch, res, index, dest, kv_valid, weights, norm = saved
+    fns = [functools.partial(_packed_grad, T, static) for T in sizes]
+    dx = jax.lax.switch(branch, fns, res, index, dest, kv_valid, weights, norm, d_out)
+    return None, dx, None, None, None, None, None
+
+
+_switch.defvjp(_switch_fwd, _switch_bwd)
 
 
 def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | None = None,
@@ -214,5 +326,5 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
     count = jnp.sum(kv_valid)
     branch = jnp.searchsorted(jnp.asarray(sizes), count)                       # first size >= count
     index, dest = _plan(kv_valid)
-    fns = [functools.partial(_packed, T, eps, heads, dtype, n_query) for T in sizes]
-    return jax.lax.switch(branch, fns, x, index, dest, kv_valid, weights, norm)
+    return _switch(sizes, (eps, heads, dtype, n_query), branch, x.astype(jnp.float32), index,
+                   dest, kv_valid, weights, norm)

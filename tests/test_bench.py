@@ -235,6 +235,54 @@ def test_jax_packed_equals_padded():
 
 
 @pytest.mark.slow  # XLA compiles
+def test_jax_packed_input_gradient_in_every_branch():
+    """pmjax.packing's own VJP (a second lax.switch over the hand-written `_packed_grad`):
+    the packed block's input gradient equals autodiff of the padded reference for every
+    packed size, the smallest up to T = B * S (no residual padding), full and with agent
+    queries only (n_query). One compiled program per variant; the branch is a run-time value."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from pmjax.llm import LLMStack, load_llm_tensors
+    from pmjax.packing import fast_llm, pack_sizes
+
+    cfg = _tiny(layers=[0, 1])
+    stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
+    load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
+    B, S, n = 3, 12, 4
+    graphdef, state = nnx.split(stack)
+    x = jax.random.normal(jax.random.key(0), (B, S, cfg.llm.hidden_size))
+    r = jax.random.normal(jax.random.key(1), x.shape)
+
+    def value_and_grad(kind, nq, x, kv, read):   # read: the output rows the loss reads
+        def run(x):
+            s = nnx.merge(graphdef, state)
+            return s.padded(x, kv) if kind == "ref" else fast_llm(s, x, kv, True, n_query=nq)
+        y, vjp = jax.vjp(run, x)
+        return y, vjp(r * read[..., None])[0]
+
+    f = jax.jit(value_and_grad, static_argnums=(0, 1))
+    sizes = pack_sizes(B * S)
+    assert len(sizes) > 2
+    rng = np.random.default_rng(0)
+    for count in [1, *sizes]:                 # count real tokens: branch = first size >= count
+        kv = np.zeros(B * S, bool)
+        kv[rng.choice(B * S, count, replace=False)] = True
+        kv = kv.reshape(B, S)
+        kv[:, 0] = True                       # every scene has a token (an agent)
+        for nq in (None, n):
+            read = kv if nq is None else kv & (np.arange(S) < n)
+            args = (x, jnp.asarray(kv), jnp.asarray(read, jnp.float32))
+            ref, g_ref = f("ref", None, *args)
+            y, g = f("pack", nq, *args)
+            assert np.abs(np.asarray(ref - y))[read].max() < 1e-5, (count, nq)
+            assert np.abs(np.asarray(g_ref - g))[kv].max() < 1e-5, (count, nq)
+            assert not np.asarray(g)[~kv].any(), (count, nq)         # padding: no gradient
+            assert np.abs(np.asarray(g))[kv].max() > 0.0, (count, nq)
+
+
+@pytest.mark.slow  # XLA compiles
 @pytest.mark.parametrize("layers", [[0], pytest.param([0, 1], marks=pytest.mark.heavy)])
 def test_jax_packed_and_padded_query_subset(layers):
     """n_query (pmtorch's query_valid of the agents): the last layer computes the first

@@ -133,6 +133,8 @@ def test_resume_equals_straight_run(synthetic_batches, tmp_path):
 
 SHARDED = textwrap.dedent("""
     import sys
+    from pmjax.host import tune_host
+    assert tune_host()["cpu_async_dispatch"] == "off (tuned)"  # as the CLIs run: sync dispatch
     import jax, numpy as np
     from flax import nnx
     from pmcore.config import load_config
@@ -172,8 +174,8 @@ SHARDED = textwrap.dedent("""
 
 @pytest.mark.slow
 def test_two_device_step_equals_single_device():
-    """Gradients, BatchNorm stats and losses of a 2-device sharded step equal one device's.
-    (Parameters after AdamW are not compared at 1e-6: Adam maps ulp-level differences of
+    """Gradients, BatchNorm stats and losses of a 2-device sharded step equal one device's,
+    with pmjax.host's settings (as the CLIs run). (Parameters after AdamW are not compared at 1e-6: Adam maps ulp-level differences of
     near-zero gradients to lr-sized updates.)"""
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
