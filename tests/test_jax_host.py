@@ -25,11 +25,12 @@ f = jax.jit(lambda x: jnp.cumsum(jnp.sin(x) * x, axis=0)[::2].sum())   # 128 MB 
 x = jnp.ones((2048, 8192), jnp.float32)
 temp = f.lower(x).compile().memory_analysis().temp_size_in_bytes
 f(x).block_until_ready()
-f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(2):
+per_call = []                # the heap may still grow once; the steady state is what counts
+for _ in range(4):
+    f0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     f(x).block_until_ready()
-print(json.dumps({"status": status, "faults": resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0,
-                  "temp": temp}))
+    per_call.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f0)
+print(json.dumps({"status": status, "faults": min(per_call), "per_call": per_call, "temp": temp}))
 """
 
 
@@ -44,8 +45,8 @@ def _probe(mode: str, env_extra=None) -> dict:
 def test_tuned_program_reuses_its_temp_buffer():
     untuned = _probe("untuned")
     pages = untuned["temp"] // 4096
-    # two calls: glibc maps and unmaps the 128 MB buffer each time, every page faulted again
-    assert untuned["faults"] > pages, untuned
+    # glibc maps and unmaps the 128 MB buffer at every call: every page faulted again
+    assert untuned["faults"] > 0.9 * pages, untuned
     tuned = _probe("tuned")
     if tuned["status"]["malloc"].startswith("skipped"):
         pytest.skip(tuned["status"]["malloc"])
@@ -57,7 +58,7 @@ def test_tuned_program_reuses_its_temp_buffer():
 def test_too_late_and_opt_out_leave_dispatch_alone():
     late = _probe("late")
     assert late["status"]["cpu_async_dispatch"].startswith("on (a JAX backend was initialised")
-    assert late["faults"] > late["temp"] // 4096      # the worker thread's arena still maps it
+    assert late["faults"] > 0.9 * late["temp"] // 4096  # the worker thread's arena still maps it
     off = _probe("tuned", {"PM_MALLOC_TUNE": "0"})
     assert off["status"] == {"malloc": "off (PM_MALLOC_TUNE=0)", "cpu_async_dispatch": "on (PM_MALLOC_TUNE=0)"}
-    assert off["faults"] > off["temp"] // 4096
+    assert off["faults"] > 0.9 * off["temp"] // 4096

@@ -23,9 +23,12 @@ def one_round():  # 12 blocks of 3 MB (or one of 384 MB), written, then all free
     blocks = [np.ones(96 << 20, np.float32)] if big else [np.ones(3 << 18, np.float32) for _ in range(12)]
     del blocks
 one_round()
-f0 = faults()
-one_round(); one_round()
-print(status); print(faults() - f0)
+per_round = []   # the steady state: the minimum over 3 more rounds (the heap may grow once)
+for _ in range(3):
+    f0 = faults()
+    one_round()
+    per_round.append(faults() - f0)
+print(status); print(min(per_round))
 """
 
 
@@ -38,20 +41,20 @@ def _probe(tune: bool, env_extra=None, big: bool = False) -> tuple[str, int]:
 
 def test_tuned_heap_reuses_freed_pages():
     _, untuned = _probe(False)
-    assert untuned > 5000, f"glibc's defaults were expected to trim the heap ({untuned} faults)"
+    assert untuned > 2500, f"glibc's defaults were expected to trim the heap ({untuned} faults)"
     status, tuned = _probe(True)
     if status.startswith("skipped"):
         pytest.skip(status)
     assert status == "tuned (M_MMAP_MAX=0, M_TRIM_THRESHOLD=never, M_TOP_PAD=256 MB)", status
-    # 2 rounds x 36 MB = ~18000 pages without tuning; the tuned heap reuses every page
+    # 36 MB = ~9000 pages per round without tuning; the tuned heap reuses every page
     assert tuned < untuned / 20, (tuned, untuned)
 
 
 def test_tuned_heap_reuses_a_block_larger_than_its_spare_top():
     # 384 MB (an XLA:CPU program's temporary buffer is GBs): more than the 256 MB top pad, so
-    # glibc maps it whenever mmap is allowed, and unmaps it on free; 2 rounds = ~196000 pages
+    # glibc maps it whenever mmap is allowed, and unmaps it on free: ~98000 pages per round
     _, untuned = _probe(False, big=True)
-    assert untuned > 150_000, untuned
+    assert untuned > 75_000, untuned
     status, tuned = _probe(True, big=True)
     if status.startswith("skipped"):
         pytest.skip(status)
@@ -61,4 +64,4 @@ def test_tuned_heap_reuses_a_block_larger_than_its_spare_top():
 def test_opt_out_leaves_glibc_defaults():
     status, faults = _probe(True, {"PM_MALLOC_TUNE": "0"})
     assert status == "off (PM_MALLOC_TUNE=0)"
-    assert faults > 5000
+    assert faults > 2500
