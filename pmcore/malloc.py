@@ -28,7 +28,9 @@ import ctypes.util
 import os
 import sys
 
-__all__ = ["tune_malloc", "MALLOC_SETTINGS"]
+__all__ = ["tune_malloc", "MALLOC_SETTINGS", "OFF_STATUS"]
+
+OFF_STATUS = "off (PM_MALLOC_TUNE=0)"   # what tune_malloc() returns when the user opted out
 
 # mallopt parameter numbers of glibc's malloc.h
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_MAX = -1, -2, -4
@@ -55,7 +57,7 @@ def tune_malloc() -> str:
 
 def _apply() -> str:
     if os.environ.get("PM_MALLOC_TUNE", "1").strip() == "0":
-        return "off (PM_MALLOC_TUNE=0)"
+        return OFF_STATUS
     if not sys.platform.startswith("linux"):
         return f"skipped: not Linux ({sys.platform})"
     try:

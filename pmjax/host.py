@@ -22,8 +22,6 @@ turns both off. Accelerator programs are unaffected (their buffers live on the d
 
 from __future__ import annotations
 
-import os
-
 import jax
 
 __all__ = ["tune_host"]
@@ -37,10 +35,10 @@ def tune_host() -> dict:
     was initialised before tune_host)")."""
     global _status
     if _status is None:
-        from pmcore.malloc import tune_malloc
+        from pmcore.malloc import OFF_STATUS, tune_malloc
 
         malloc = tune_malloc()
-        if os.environ.get("PM_MALLOC_TUNE", "1").strip() == "0":
+        if malloc == OFF_STATUS:
             dispatch = "on (PM_MALLOC_TUNE=0)"
         elif _backends_initialized():
             dispatch = "on (a JAX backend was initialised before tune_host)"

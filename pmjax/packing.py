@@ -97,10 +97,16 @@ def _scene_attention(q, k, v, allowed, dtype):
                       preferred_element_type=jnp.float32).reshape(B, Lq, Hkv * r * Dh)
 
 
-def _mlp(h, w, eps, dtype):
+def _mlp_res(h, w, eps, dtype):
+    """The MLP (without the residual) of h, and its gate and up projections (what its input
+    gradient, `_mlp_t`, needs)."""
     g = _rms(h, w["post_norm"], eps)
-    return _dot(jax.nn.silu(_dot(g, w["gate"], None, dtype)) * _dot(g, w["up"], None, dtype),
-                w["down"], None, dtype)
+    gate, up = _dot(g, w["gate"], None, dtype), _dot(g, w["up"], None, dtype)
+    return _dot(jax.nn.silu(gate) * up, w["down"], None, dtype), gate, up
+
+
+def _mlp(h, w, eps, dtype):
+    return _mlp_res(h, w, eps, dtype)[0]
 
 
 def _layer(h, w, eps, heads, allowed, dtype, n_query=None):
@@ -193,19 +199,17 @@ def _packed(T, static, x, index, dest, kv_valid, weights, norm):
             q = q.reshape(B, n, Hkv, Hq // Hkv, Dh)
             a = _to_grid(h, agents, T) + _dot(_scene_attention(q, k, v, allowed, dtype),
                                               w["o"], w["ob"], dtype)
-            g = _rms(a, w["post_norm"], eps)
-            up_in = (_dot(g, w["gate"], None, dtype), _dot(g, w["up"], None, dtype))
-            a2 = a + _dot(jax.nn.silu(up_in[0]) * up_in[1], w["down"], None, dtype)  # (B, n, H)
+            m, gate, up = _mlp_res(a, w, eps, dtype)
+            a2 = a + m                                                          # (B, n, H)
             out = _rms(a2, norm, eps) * kv_valid[:, :n, None]
-            res.append(dict(h=rows(h), q=q, k=k, v=v, h1=a, gate=up_in[0], up=up_in[1], h2=a2))
+            res.append(dict(h=rows(h), q=q, k=k, v=v, h1=a, gate=gate, up=up, h2=a2))
             return _pad_queries(out, S), res
         q = grid(_dot(hn, w["q"], w["qb"], dtype)).reshape(B, S, Hkv, Hq // Hkv, Dh)
         o = _to_rows(_scene_attention(q, k, v, allowed, dtype), idx)            # (T, Hq*Dh)
         h1 = h + _dot(o, w["o"], w["ob"], dtype)
-        g = _rms(h1, w["post_norm"], eps)
-        gate, up = _dot(g, w["gate"], None, dtype), _dot(g, w["up"], None, dtype)
+        m, gate, up = _mlp_res(h1, w, eps, dtype)
         res.append(dict(h=rows(h), q=q, k=k, v=v, h1=rows(h1), gate=rows(gate), up=rows(up)))
-        h = h1 + _dot(jax.nn.silu(gate) * up, w["down"], None, dtype)
+        h = h1 + m
     res.append(dict(h=rows(h)))
     return grid(_rms(h, norm, eps)), res
 
@@ -242,6 +246,8 @@ def _packed_grad(T, static, res, index, dest, kv_valid, weights, norm, d_out):
     grid = lambda a: _to_grid(a, slots, T)
     cut = lambda a: a[:T]
     att = lambda q, k, v: _scene_attention(q, k, v, allowed, dtype)
+    kv_t = lambda dk, dv, w: (_dot_t(_to_rows(dk.reshape(B, S, Hkv * Dh), idx), w["k"], dtype)
+                              + _dot_t(_to_rows(dv.reshape(B, S, Hkv * Dh), idx), w["v"], dtype))
     last = len(weights) - 1
     if n_query is not None:
         n, agents = n_query, slots[:, :n_query]
@@ -252,8 +258,7 @@ def _packed_grad(T, static, res, index, dest, kv_valid, weights, norm, d_out):
         dq, dk, dv = jax.vjp(att, r["q"], r["k"], r["v"])[1](_dot_t(d_a, w["o"], dtype))
         gather = lambda a: jax.vjp(lambda t: _to_grid(t, agents, T), a)[1]     # (B, n) <- rows
         d_hn = gather(h)(_dot_t(dq.reshape(B, n, Hq * Dh), w["q"], dtype))[0]
-        d_hn = d_hn + (_dot_t(_to_rows(dk.reshape(B, S, Hkv * Dh), idx), w["k"], dtype)
-                       + _dot_t(_to_rows(dv.reshape(B, S, Hkv * Dh), idx), w["v"], dtype))
+        d_hn = d_hn + kv_t(dk, dv, w)                                          # (T, H)
         d_h = gather(h)(d_a)[0] + _rms_t(h, w["in_norm"], eps, d_hn)
         layers = range(last - 1, -1, -1)
     else:
@@ -266,8 +271,7 @@ def _packed_grad(T, static, res, index, dest, kv_valid, weights, norm, d_out):
         d_o = grid(_dot_t(d_h1, w["o"], dtype))                                 # (B, S, Hq*Dh)
         dq, dk, dv = jax.vjp(att, r["q"], r["k"], r["v"])[1](d_o)
         d_hn = (_dot_t(_to_rows(dq.reshape(B, S, Hq * Dh), idx), w["q"], dtype)       # (T, H)
-                + _dot_t(_to_rows(dk.reshape(B, S, Hkv * Dh), idx), w["k"], dtype)
-                + _dot_t(_to_rows(dv.reshape(B, S, Hkv * Dh), idx), w["v"], dtype))
+                + kv_t(dk, dv, w))
         d_h = d_h1 + _rms_t(h, w["in_norm"], eps, d_hn)
     return grid(d_h)
 
