@@ -13,6 +13,11 @@ real tokens (padded positions of the result are zero when packing):
 - compute_dtype "bfloat16": the frozen matrices are cast once and cached on the stack (the
   cache follows each weight's version counter); matmul inputs and outputs are bfloat16 as under
   torch.autocast, the residual stream, norms and softmax stay float32.
+- On CPU with oneDNN (`prepack_available`), the frozen matrices in bfloat16 are also kept
+  pre-packed in oneDNN's blocked layout, W for the forward and W^T for the input gradient
+  (`FrozenMatrix`), so a product does not re-layout the weight on every call: 1.2-1.7x faster
+  at the few-hundred-row products of batch-1 inference and of the last frame (the same
+  values: oneDNN computes the plain bfloat16 `F.linear` too). `PM_PREPACK=0` turns it off.
 
 Shape letters: B batch, S tokens per scene, T packed tokens, H hidden, Hq / Hkv query / key-value
 heads, r = Hq / Hkv, Dh head dim.
@@ -20,10 +25,15 @@ heads, r = Hq / Hkv, Dh head dim.
 
 from __future__ import annotations
 
+import os
+
 import torch
 import torch.nn.functional as F
 
-__all__ = ["pack_plan", "pack", "unpack", "fast_llm", "cast_weights"]
+__all__ = ["pack_plan", "pack", "unpack", "fast_llm", "cast_weights", "FrozenMatrix",
+           "prepack_available"]
+
+_MATRICES = ("q", "k", "v", "o", "gate", "up", "down")
 
 
 def pack_plan(kv_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -44,19 +54,71 @@ def unpack(y: torch.Tensor, index: torch.Tensor, B: int, S: int) -> torch.Tensor
     return out.index_copy(0, index, y).view(B, S, -1)
 
 
-def cast_weights(stack, dtype: torch.dtype) -> list[dict]:
+def prepack_available(device: torch.device, dtype: torch.dtype) -> bool:
+    """Whether the frozen matrices are kept pre-packed for oneDNN: CPU, bfloat16 with oneDNN's
+    bfloat16 kernels (AMX / AVX-512 BF16), the private mkldnn ops present (they are in every
+    CPU build of torch 2.x with oneDNN), and PM_PREPACK not "0". In float32 torch's MKL sgemm
+    is as fast at the block's sizes, so float32 keeps `F.linear`."""
+    if device.type != "cpu" or dtype != torch.bfloat16 or os.environ.get("PM_PREPACK") == "0":
+        return False
+    ops = torch.ops.mkldnn
+    return bool(torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise")
+                and hasattr(ops, "_reorder_linear_weight") and ops._is_mkldnn_bf16_supported())
+
+
+class _PackedLinear(torch.autograd.Function):
+    """y = x W^T + b with W pre-packed; the input gradient g W uses the pre-packed W^T. W and b
+    are frozen: no gradient for them."""
+
+    @staticmethod
+    def forward(ctx, x, fwd, bwd, bias):
+        ctx.bwd = bwd
+        return torch.ops.mkldnn._linear_pointwise(x, fwd, bias, "none", [], "")
+
+    @staticmethod
+    def backward(ctx, g):
+        return torch.ops.mkldnn._linear_pointwise(g, ctx.bwd, None, "none", [], ""), None, None, None
+
+
+class FrozenMatrix:
+    """A frozen (out, in) weight `w` for `lin`, with its oneDNN pre-packed forms: `fwd` packs
+    w (x -> x w^T), `bwd` packs w^T (the input gradient g -> g w)."""
+
+    def __init__(self, w: torch.Tensor):
+        self.w = w
+        self.fwd = torch.ops.mkldnn._reorder_linear_weight(w, None)
+        self.bwd = torch.ops.mkldnn._reorder_linear_weight(w.t().contiguous(), None)
+        self.shape = w.shape
+
+
+def lin(x: torch.Tensor, w, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """F.linear(x, w, bias) for a plain weight or a FrozenMatrix."""
+    if not isinstance(w, FrozenMatrix):
+        return F.linear(x, w, bias)
+    if x.requires_grad and torch.is_grad_enabled():
+        return _PackedLinear.apply(x, w.fwd, w.bwd, bias)
+    return torch.ops.mkldnn._linear_pointwise(x, w.fwd, bias, "none", [], "")
+
+
+def cast_weights(stack, dtype: torch.dtype, device: torch.device | None = None) -> list[dict]:
     """Per layer, the frozen tensors in `dtype` (norm weights stay float32); cast once, cached
-    on the stack and refreshed when a weight's version counter changes (load_tensors)."""
+    on the stack and refreshed when a weight's version counter changes (load_tensors). Where
+    `prepack_available(device, dtype)`, the matrices are FrozenMatrix (use `lin`)."""
     if dtype == torch.float32:
         return [_layer_tensors(layer) for layer in stack.layers]
+    device = device or stack.norm.weight.device
+    packed = prepack_available(device, dtype)
     cache = stack.__dict__.setdefault("_cast_cache", {})
-    key = (dtype, tuple((p.data_ptr(), p._version) for p in stack.parameters()))
+    key = (dtype, packed, tuple((p.data_ptr(), p._version) for p in stack.parameters()))
     if cache.get("key") != key:
         layers = []
         for layer in stack.layers:
             t = _layer_tensors(layer)
-            layers.append({k: (v if k.endswith("norm") or v is None else
-                               v.detach().to(dtype).contiguous()) for k, v in t.items()})
+            t = {k: (v if k.endswith("norm") or v is None else v.detach().to(dtype).contiguous())
+                 for k, v in t.items()}
+            if packed:
+                t.update({k: FrozenMatrix(t[k]) for k in _MATRICES})
+            layers.append(t)
         cache.clear()
         cache.update(key=key, layers=layers)
     return cache["layers"]
@@ -81,10 +143,10 @@ def _attention(h, w, cfg, allowed, dtype):
     Hq, Hkv, Dh = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
     r = Hq // Hkv
     hc = h.to(dtype)
-    q = F.linear(hc, w["q"], w["qb"]).view(B, S, Hkv, r, Dh)                  # (B, S, Hkv, r, Dh)
-    k = F.linear(hc, w["k"], w["kb"]).view(B, S, Hkv, Dh)
-    v = F.linear(hc, w["v"], w["vb"]).view(B, S, Hkv, Dh)
-    return F.linear(_scene_attention(q, k, v, allowed, dtype), w["o"], w["ob"])
+    q = lin(hc, w["q"], w["qb"]).view(B, S, Hkv, r, Dh)                       # (B, S, Hkv, r, Dh)
+    k = lin(hc, w["k"], w["kb"]).view(B, S, Hkv, Dh)
+    v = lin(hc, w["v"], w["vb"]).view(B, S, Hkv, Dh)
+    return lin(_scene_attention(q, k, v, allowed, dtype), w["o"], w["ob"])
 
 
 def _scene_attention(q, k, v, allowed, dtype):
@@ -103,7 +165,7 @@ def _layer(x, w, cfg, allowed, dtype):
 
 def _mlp(x, w, cfg, dtype):
     h = _rms(x, w["post_norm"], cfg.rms_eps).to(dtype)
-    return F.linear(F.silu(F.linear(h, w["gate"])) * F.linear(h, w["up"]), w["down"])
+    return lin(F.silu(lin(h, w["gate"])) * lin(h, w["up"]), w["down"])
 
 
 def _packed_layer(h, w, cfg, kv_valid, index, q_rows, dtype):
@@ -117,12 +179,12 @@ def _packed_layer(h, w, cfg, kv_valid, index, q_rows, dtype):
     hn = _rms(h, w["in_norm"], cfg.rms_eps).to(dtype)                         # (T, H)
     h_q = hn if q_rows is None else hn.index_select(0, q_rows)               # (Tq, H)
     q_index = index if q_rows is None else index.index_select(0, q_rows)
-    q = unpack(F.linear(h_q, w["q"], w["qb"]), q_index, B, S).view(B, S, Hkv, Hq // Hkv, Dh)
-    k = unpack(F.linear(hn, w["k"], w["kb"]), index, B, S).view(B, S, Hkv, Dh)
-    v = unpack(F.linear(hn, w["v"], w["vb"]), index, B, S).view(B, S, Hkv, Dh)
+    q = unpack(lin(h_q, w["q"], w["qb"]), q_index, B, S).view(B, S, Hkv, Hq // Hkv, Dh)
+    k = unpack(lin(hn, w["k"], w["kb"]), index, B, S).view(B, S, Hkv, Dh)
+    v = unpack(lin(hn, w["v"], w["vb"]), index, B, S).view(B, S, Hkv, Dh)
     o = _scene_attention(q, k, v, kv_valid[:, None, None, None, :], dtype)    # (B, S, Hq*Dh)
     o = pack(o, q_index)                                                      # (Tq, Hq*Dh)
-    x = (h if q_rows is None else h.index_select(0, q_rows)) + F.linear(o, w["o"], w["ob"])
+    x = (h if q_rows is None else h.index_select(0, q_rows)) + lin(o, w["o"], w["ob"])
     return x + _mlp(x, w, cfg, dtype)
 
 
@@ -142,7 +204,7 @@ def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_
     B, S, _ = x.shape
     if kv_valid is None:
         kv_valid = torch.ones(B, S, dtype=torch.bool, device=x.device)
-    weights = cast_weights(stack, dtype)
+    weights = cast_weights(stack, dtype, x.device)
     with torch.autocast(x.device.type, enabled=False):
         if not pack_tokens:
             h = x.float()

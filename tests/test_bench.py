@@ -134,6 +134,87 @@ def test_torch_packed_equals_padded():
     assert (y16 - auto)[kv].abs().max().item() < BF16_MAX_ABS          # as autocast does
 
 
+def _prepack_or_skip():
+    import torch
+
+    from pmtorch.packing import prepack_available
+
+    if not prepack_available(torch.device("cpu"), torch.bfloat16):
+        pytest.skip("this CPU / torch build has no oneDNN bfloat16 kernels (or PM_PREPACK=0)")
+
+
+@pytest.mark.parametrize("shape", [(7, 48, 80), (130, 64, 64)])   # (rows, in, out)
+def test_torch_frozen_matrix_linear_and_input_gradient(shape):
+    """pmtorch.packing.lin with a pre-packed FrozenMatrix: the value of F.linear in bfloat16
+    and the input gradient g W (from the packed W^T), bias included; no weight gradient."""
+    _prepack_or_skip()
+    import torch
+    import torch.nn.functional as F
+
+    from pmtorch.packing import FrozenMatrix, lin
+
+    n, d_in, d_out = shape
+    g = torch.Generator().manual_seed(3)
+    w = torch.randn(d_out, d_in, generator=g).bfloat16()
+    b = torch.randn(d_out, generator=g).bfloat16()
+    m = FrozenMatrix(w)
+    x = torch.randn(n, d_in, generator=g).bfloat16().requires_grad_(True)
+    r = torch.randn(n, d_out, generator=g).bfloat16()
+    y = lin(x, m, b)
+    (gx,) = torch.autograd.grad((y.float() * r.float()).sum(), x)
+    ref = F.linear(x.detach().float(), w.float(), b.float())
+    ulp = ref.abs().max().item() * 2 ** -7                           # bfloat16 output rounding
+    assert y.dtype == torch.bfloat16 and (y.float() - ref).abs().max().item() <= ulp
+    gref = r.float() @ w.float()
+    assert (gx.float() - gref).abs().max().item() <= gref.abs().max().item() * 2 ** -7
+    with torch.no_grad():                                            # inference: no Function
+        assert torch.equal(lin(x, m, b), y.detach())
+
+
+def test_torch_prepacked_bf16_block_equals_plain(monkeypatch):
+    """fast_llm in bfloat16 with the frozen matrices pre-packed (the CPU default) against
+    PM_PREPACK=0 (plain bfloat16 F.linear): outputs and input gradients within bfloat16
+    rounding of each other, and no further from float32 than the plain path."""
+    _prepack_or_skip()
+    import torch
+
+    from pmtorch.packing import FrozenMatrix, cast_weights, fast_llm
+
+    cfg = _tiny(layers=[0, 1])
+    stack = _torch_stack(cfg)
+    kv = torch.from_numpy(_valid(cfg))
+    gen = torch.Generator().manual_seed(5)
+    wanted = kv & (torch.rand(kv.shape, generator=gen) < 0.4)
+    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen, requires_grad=True)
+    r = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen) * wanted[..., None]
+
+    def run(dtype):
+        stack.cfg = dataclasses.replace(cfg.llm, compute_dtype=dtype)
+        y = fast_llm(stack, x, kv, pack_tokens=True, query_valid=wanted)
+        (gx,) = torch.autograd.grad((y * r).sum(), x)
+        return y.detach(), gx
+
+    y32, g32 = run("float32")
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("PM_PREPACK", flag)
+        out[flag] = run("bfloat16")
+        kinds = {type(v).__name__ for v in cast_weights(stack, torch.bfloat16)[0].values()}
+        assert ("FrozenMatrix" in kinds) == (flag == "1"), kinds
+    (yp, gp), (yq, gq) = out["0"], out["1"]
+    assert (yp - yq)[wanted].abs().max().item() < BF16_MAX_ABS
+    assert (gp - gq)[kv].norm().item() / gp[kv].norm().item() < BF16_REL
+    for y, gx in out.values():
+        assert (y - y32)[wanted].norm().item() / y32[wanted].norm().item() < BF16_REL
+        assert (gx - g32)[kv].norm().item() / g32[kv].norm().item() < BF16_REL
+    # the cache follows the weights: new values re-pack
+    with torch.no_grad():
+        stack.layers[0].mlp.up_proj.weight.mul_(2.0)
+    m = cast_weights(stack, torch.bfloat16)[0]["up"]
+    assert isinstance(m, FrozenMatrix)
+    assert torch.equal(m.w, stack.layers[0].mlp.up_proj.weight.detach().bfloat16())
+
+
 @pytest.mark.parametrize("layers", [[0], [0, 1]])
 def test_torch_packed_query_subset(layers):
     """query_valid: the last layer computes only the wanted rows (every real token stays a
