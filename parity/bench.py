@@ -10,7 +10,11 @@ read back here. `--synthetic N`: the scenes are written and preprocessed once, h
 children read that folder (`--data`), so both twins time the same scenes.
 
 `--llm both` also runs the RealMotion counterpart (`counterpart`) right after each twin's own run
-and reports PanguMotion / RealMotion inference latency per twin (goal <= GOAL_LATENCY_RATIO).
+and reports PanguMotion / RealMotion inference latency per twin (goal <= GOAL_LATENCY_RATIO):
+the model's child also builds the counterpart and times both batch-1 clips alternately
+(`--latency-baseline`, the report's `paired_latency`), and that ratio is the goal's (the ratio
+of the two separate runs, minutes apart on a machine whose speed drifts, is kept as
+`latency_ratio_separate`).
 
 Ratios (`twin_ratios`, constants in pmcore.bench): per twin,
     train_over_upstream = train_samples_per_s / torch fp32 matmul GFLOP/s / U,
@@ -75,12 +79,17 @@ def _twins(text: str) -> list[str]:
 
 
 def child_argv(twin: str, config: str, sets, batch: int, steps: int, data, quick: bool,
-               json_path) -> list[str]:
-    """The command line of one twin's bench (`python -m pmjax.cli bench ...`)."""
+               json_path, latency_baseline: tuple[str, list[str]] | None = None) -> list[str]:
+    """The command line of one twin's bench (`python -m pmjax.cli bench ...`);
+    latency_baseline (config, sets): its --latency-baseline flags."""
     argv = [sys.executable, "-m", _MODULES[twin], "bench", "--config", str(config),
             "--batch", str(batch), "--steps", str(steps), "--json", str(json_path)]
     for s in sets:
         argv += ["--set", s]
+    if latency_baseline is not None:
+        argv += ["--latency-baseline", str(latency_baseline[0])]
+        for s in latency_baseline[1]:
+            argv += ["--latency-baseline-set", s]
     if data:
         argv += ["--data", str(data)]
     if quick:
@@ -139,12 +148,25 @@ def twin_ratios(twin: str, r: dict, torch_matmul: float | None, base: dict | Non
         "loader_over_train": _ratio(r.get("loader_samples_per_s"), r.get("train_samples_per_s")),
         "loader_goal": pb.GOAL_LOADER_OVER_TRAIN,
     }
+    paired = r.get("paired_latency")
     if base is not None:
         out.update(latency_ratio=_ratio(r.get("infer_ms_p50"), base.get("infer_ms_p50")),
                    stream_latency_ratio=_ratio(r.get("stream_step_ms_p50"),
                                                base.get("stream_step_ms_p50")),
-                   latency_goal=pb.GOAL_LATENCY_RATIO)
+                   latency_goal=pb.GOAL_LATENCY_RATIO, latency_source=LATENCY_SEPARATE)
+    if paired:   # timed interleaved in the model's own process: preferred
+        out.update(latency_ratio_separate=out.get("latency_ratio"),
+                   stream_latency_ratio_separate=out.get("stream_latency_ratio"),
+                   latency_ratio=paired.get("latency_ratio_p50"),
+                   stream_latency_ratio=paired.get("stream_latency_ratio_p50"),
+                   latency_goal=pb.GOAL_LATENCY_RATIO,
+                   latency_source=LATENCY_PAIRED.format(n=paired.get("pairs")))
     return out
+
+
+LATENCY_SEPARATE = "separate processes: the model's infer_ms_p50 / its counterpart run's"
+LATENCY_PAIRED = ("paired in the model's process: median of {n} per-pair ratios, the two clips "
+                  "timed alternately (paired_latency)")
 
 
 def _torch_matmul_here(n: int) -> float:
@@ -223,6 +245,7 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
         b_cfg, b_sets = counterpart(cfg, baseline)
         shared = [s for s in sets if not s.strip().startswith("llm.")]  # data, model, train
         runs.append(("baseline", b_cfg or config, shared + b_sets))
+    paired = (runs[1][1], runs[1][2]) if llm == "both" else None
     merged = {"config": str(config), "set": sets, "batch": batch, "steps": steps,
               "source": data or (f"synthetic:{synthetic}" if synthetic else "anchor"),
               "quick": quick, "twins": {}, "errors": {}}
@@ -237,7 +260,8 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
             for kind, c, s in runs:
                 path = Path(tmp) / f"{twin}_{kind}.json"
                 d = folders.get(repr(load_config(c, s).data), data)
-                argv = child_argv(twin, c, s, batch, steps, d, quick, path)
+                argv = child_argv(twin, c, s, batch, steps, d, quick, path,
+                                  paired if kind == "model" else None)
                 print(f"parity bench: {twin} {kind} ({c}) ...", file=log, flush=True)
                 if kind == "model":
                     probes[twin] = [torch_matmul_probe(mm_n)]
@@ -314,7 +338,8 @@ def format_report(m: dict) -> str:
               f"{'ratio':26s}" + "".join(f"{t:>12s}" for t in m["goals"]) + f"{'goal':>12s}"]
     rows = [("train_over_upstream", "train_goal", ">="), ("llm_over_matmul", None, ""),
             ("llm_over_matmul_dtype", "llm_goal", ">="), ("loader_over_train", "loader_goal", ">="),
-            ("latency_ratio", "latency_goal", "<="), ("stream_latency_ratio", None, "")]
+            ("latency_ratio", "latency_goal", "<="), ("stream_latency_ratio", None, ""),
+            ("latency_ratio_separate", None, ""), ("stream_latency_ratio_separate", None, "")]
     for key, goal, op in rows:
         if not any(key in g for g in m["goals"].values()):
             continue
@@ -323,6 +348,9 @@ def format_report(m: dict) -> str:
         gtxt = f"{op} " + "/".join(goals) if goals and set(goals) != {"-"} else ""
         lines.append(f"{key:26s}" + "".join(f"{_fmt(g.get(key)):>12s}" for g in m["goals"].values())
                      + f"{gtxt:>12s}")
+    for t, g in m["goals"].items():
+        if g.get("latency_source"):
+            lines.append(f"latency_ratio ({t}): {g['latency_source']}")
     for run, err in m["errors"].items():
         lines.append(f"ERROR {run}: {err.splitlines()[0]}")
     return "\n".join(lines)

@@ -89,6 +89,36 @@ def time_calls(fn: Callable[[], object], repeat: int, warmup: int = 2) -> dict:
     return {"median_s": statistics.median(times), "min_s": min(times), "times_s": times}
 
 
+def paired_latency(a: tuple[Callable, Callable], b: tuple[Callable, Callable], repeat: int,
+                   warmup: int = 2, clock: Callable[[], float] = time.perf_counter) -> dict:
+    """A model's (clip, stream step) and its counterpart's, timed interleaved in one process.
+
+    Every call blocks until done. For each of the clip and the stream step: `warmup` untimed
+    calls of each, then `repeat` pairs in the order A B, B A, A B, ... (no side always first),
+    so that both see the same phase of a noisy machine. Returns the medians of each side and the
+    median of the per-pair ratios A / B: {"infer_ms_p50", "baseline_infer_ms_p50",
+    "latency_ratio_p50", "stream_step_ms_p50", "baseline_stream_step_ms_p50",
+    "stream_latency_ratio_p50", "pairs"}.
+    """
+    out = {"pairs": max(1, repeat)}
+    for i, (name, ratio) in enumerate((("infer_ms_p50", "latency_ratio_p50"),
+                                       ("stream_step_ms_p50", "stream_latency_ratio_p50"))):
+        fa, fb = a[i], b[i]
+        for _ in range(warmup):
+            fa()
+            fb()
+        ta, tb = [], []
+        for k in range(max(1, repeat)):
+            for f, acc in (((fa, ta), (fb, tb)) if k % 2 == 0 else ((fb, tb), (fa, ta))):
+                t0 = clock()
+                f()
+                acc.append(clock() - t0)
+        out[name] = statistics.median(ta) * 1e3
+        out[f"baseline_{name}"] = statistics.median(tb) * 1e3
+        out[ratio] = statistics.median(x / y for x, y in zip(ta, tb))
+    return out
+
+
 def peak_rss_mb() -> float:
     """Peak resident set size of this process so far (MiB; Linux reports ru_maxrss in KiB)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -381,6 +411,13 @@ def add_bench_arguments(parser) -> None:
                         "and 40-200 lanes: padding vs packing); default: the anchor batch of "
                         "the real AV2 samples in ../shared")
     g.add_argument("--synthetic", type=int, default=0, metavar="N", help="N synthetic scenes")
+    parser.add_argument("--latency-baseline", default=None, metavar="CONFIG",
+                        help="also build this config's model (e.g. realmotion) and time its "
+                             "batch-1 clip and stream step interleaved with the model's, in "
+                             "this process: the JSON's paired_latency (PanguMotion / "
+                             "RealMotion latency on one machine phase)")
+    parser.add_argument("--latency-baseline-set", action="append", default=[],
+                        metavar="SECTION.KEY=VALUE", help="overrides for --latency-baseline")
     # tests: the twins' quick mode (only the model's LLM path, a 512^3 matmul, 2 loader batches)
     parser.add_argument("--quick", action="store_true", help=argparse.SUPPRESS)
 
@@ -388,6 +425,7 @@ def add_bench_arguments(parser) -> None:
 def bench_cli(args, run_bench) -> int:
     """Runs a twin's run_bench from parsed add_bench_arguments flags; prints a summary, writes
     --json. Returns the exit status (2 with the reason on stderr for a missing input)."""
+    import dataclasses
     import sys
 
     from .config import load_config
@@ -396,6 +434,16 @@ def bench_cli(args, run_bench) -> int:
     extra = {"quick": True} if getattr(args, "quick", False) else {}
     if getattr(args, "threads", 0):
         extra["threads"] = args.threads
+    if getattr(args, "latency_baseline", None):
+        base = load_config(args.latency_baseline, args.latency_baseline_set)
+        if base.data != cfg.data:
+            diff = [f.name for f in dataclasses.fields(cfg.data)
+                    if getattr(cfg.data, f.name) != getattr(base.data, f.name)]
+            print(f"bench: error: --latency-baseline {args.latency_baseline}: data.{', data.'.join(diff)} "
+                  f"differ from --config {args.config}'s; both clips must read the same scenes",
+                  file=sys.stderr)
+            return 2
+        extra["latency_baseline"] = base
     try:
         report = run_bench(cfg, batch=args.batch, steps=args.steps, data=args.data,
                            synthetic=args.synthetic, **extra)
@@ -405,6 +453,13 @@ def bench_cli(args, run_bench) -> int:
     for k in BENCH_KEYS:
         v = report.get(k)
         print(f"{k:24s} {v:.4g}" if isinstance(v, float) else f"{k:24s} {v}")
+    paired = report.get("paired_latency")
+    if paired:
+        print(f"paired with {paired['config']}: clip {paired['infer_ms_p50']:.1f} vs "
+              f"{paired['baseline_infer_ms_p50']:.1f} ms (ratio {paired['latency_ratio_p50']:.3g}), "
+              f"stream step {paired['stream_step_ms_p50']:.1f} vs "
+              f"{paired['baseline_stream_step_ms_p50']:.1f} ms "
+              f"(ratio {paired['stream_latency_ratio_p50']:.3g}), {paired['pairs']} pairs")
     write_json_report(report, args.json)
     return 0
 

@@ -66,8 +66,9 @@ def _block(tree):
     return jax.tree.map(lambda a: a.block_until_ready(), tree)
 
 
-def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
-    """(three-frame clip ms, one sub-scene with memory ms), eval, medians (compiled first)."""
+def _latency_fns(model, arrays: dict):
+    """(three-frame clip, one sub-scene with memory) callables at batch `arrays`, eval, each
+    blocking until done (compiled at their first call)."""
     _, state = nnx.split(model)
     first, step, last = forward_fns(model)
     G = arrays["x_key_valid"].shape[0]
@@ -81,11 +82,23 @@ def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
             out = last(state, frames[-1], mem)
         return _block(out)
 
-    clip_t = pb.time_calls(clip, repeat)["median_s"]
     _, mem = first(state, frames[0])
     g = min(1, G - 1)
-    step_t = pb.time_calls(lambda: _block(step(state, frames[g], mem)), repeat)["median_s"]
-    return clip_t * 1e3, step_t * 1e3
+    return clip, lambda: _block(step(state, frames[g], mem))
+
+
+def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
+    """(three-frame clip ms, one sub-scene with memory ms), eval, medians (compiled first)."""
+    clip, stream = _latency_fns(model, arrays)
+    return (pb.time_calls(clip, repeat)["median_s"] * 1e3,
+            pb.time_calls(stream, repeat)["median_s"] * 1e3)
+
+
+def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
+    """pmcore.bench.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
+    base = build_model(pb.bench_config(base_cfg), seed=0)
+    out = pb.paired_latency(_latency_fns(model, arrays), _latency_fns(base, arrays), repeat)
+    return {"config": base_cfg.name, **out}
 
 
 def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
@@ -174,9 +187,12 @@ def _train(model, cfg, batch: dict, repeat: int, prng_impl=None) -> dict:
 
 
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
-              loader_batches: int = 20, quick: bool = False, prng_impl: str | None = None) -> dict:
+              loader_batches: int = 20, quick: bool = False, prng_impl: str | None = None,
+              latency_baseline=None) -> dict:
     """The bench report (see module doc); every timing in one process.
 
+    latency_baseline: a Config (e.g. realmotion) whose batch-1 latency is timed interleaved
+    with the model's (report key "paired_latency"; its programs compile first).
     prng_impl: the dropout key's PRNG ("rbg" compiles the train step about 3x faster on CPU than
     the default threefry; None: JAX's default, as `pmjax train` uses).
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
@@ -197,6 +213,8 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     model = train["model"]
     one = {k: v[:, :1] for k, v in arrays.items()}
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
+    paired = None if latency_baseline is None else \
+        paired_latency(model, latency_baseline, one, 1 if quick else max(2 * repeat, 10))
     G = arrays["x_key_valid"].shape[0]
     way = "fast_packed" if cfg.llm.pack_tokens else "model"
     llm = llm_block_bench(model, cfg, frame(arrays, G - 1), max(2, repeat // 2),
@@ -227,4 +245,6 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         **host,
         **pb.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
     }
+    if paired is not None:
+        report["paired_latency"] = paired
     return report

@@ -100,28 +100,51 @@ def _use_fast_llm(model, cfg) -> bool:
                 getattr(model.llm, "handles_pack_tokens", False))
 
 
-def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
-    """(three-frame clip ms, one sub-scene with memory ms), eval, no grad, medians."""
+def _latency_fns(model, arrays: dict):
+    """(three-frame clip, one sub-scene with memory) callables at batch `arrays`, eval, no grad."""
     G = arrays["x_key_valid"].shape[0]
     frames = [to_tensors(frame(arrays, g)) for g in range(G)]
     model.eval()
+
+    @torch.no_grad()
+    def clip():
+        memory = None
+        for i, f in enumerate(frames):
+            _, memory = model(f, memory, need_memory=i < len(frames) - 1)
+
     with torch.no_grad():
-        def clip():
-            memory = None
-            for i, f in enumerate(frames):
-                _, memory = model(f, memory, need_memory=i < len(frames) - 1)
-        clip_t = pb.time_calls(clip, repeat)["median_s"]
         _, memory = model(frames[0], None)
-        g = min(1, G - 1)
-        step_t = pb.time_calls(lambda: model(frames[g], memory), repeat)["median_s"]
-    return clip_t * 1e3, step_t * 1e3
+    g = min(1, G - 1)
+
+    @torch.no_grad()
+    def step():
+        model(frames[g], memory)
+
+    return clip, step
+
+
+def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
+    """(three-frame clip ms, one sub-scene with memory ms), eval, no grad, medians."""
+    clip, step = _latency_fns(model, arrays)
+    return (pb.time_calls(clip, repeat)["median_s"] * 1e3,
+            pb.time_calls(step, repeat)["median_s"] * 1e3)
+
+
+def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
+    """pmcore.bench.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
+    base = build_model(pb.bench_config(base_cfg), seed=0)
+    out = pb.paired_latency(_latency_fns(model, arrays), _latency_fns(base, arrays), repeat)
+    return {"config": base_cfg.name, **out}
 
 
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
-              loader_batches: int = 20, quick: bool = False, threads: int | None = None) -> dict:
+              loader_batches: int = 20, quick: bool = False, threads: int | None = None,
+              latency_baseline=None) -> dict:
     """The bench report (see module doc); every timing in one process.
 
     threads: torch intra-op threads (default: every core of this process's CPU set).
+    latency_baseline: a Config (e.g. realmotion) whose batch-1 latency is timed interleaved
+    with the model's (report key "paired_latency").
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
     from pmcore.malloc import tune_malloc
@@ -142,6 +165,8 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     train_t = pb.time_calls(lambda: train_step(runner, opt, arrays_batch, cfg), repeat)
     one = {k: v[:, :1] for k, v in arrays.items()}                       # batch 1, first scene
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
+    paired = None if latency_baseline is None else \
+        paired_latency(model, latency_baseline, one, 1 if quick else max(2 * repeat, 10))
     way = "fast_packed" if fast else "model"
     llm = llm_block_bench(model, cfg, frame(arrays, arrays["x_key_valid"].shape[0] - 1),
                           max(2, repeat // 2), [way] if quick else None) if cfg.llm.enabled else {}
@@ -169,4 +194,6 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "malloc": malloc,
         **pb.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
     }
+    if paired is not None:
+        report["paired_latency"] = paired
     return report

@@ -55,6 +55,55 @@ def test_llm_flops_matches_hand_count():
     assert pb.llm_flops(llm, 0, 10) == 10 * 4 * 12 * 128
 
 
+def test_paired_latency_interleaves_and_takes_per_pair_ratios():
+    """pmcore.bench.paired_latency on a fake clock: calls alternate A B, B A, ... after the
+    warm-ups; on a machine whose speed drifts from one pair of calls to the next (x1.5 per
+    pair here) each pair sees one speed, so the per-pair ratios are exact (timing all A calls,
+    then all B calls, would read a ratio of 1.5 * 1.5^4 for the clip)."""
+    now, calls = [0.0], []
+
+    def make(name, cost):
+        def f():
+            now[0] += cost * 1.5 ** (len(calls) // 2)    # the speed of this pair of calls
+            calls.append(name)
+        return f
+
+    out = pb.paired_latency((make("a_clip", 3.0), make("a_step", 1.2)),
+                            (make("b_clip", 2.0), make("b_step", 1.0)), repeat=4, warmup=1,
+                            clock=lambda: now[0])
+    assert calls[:2] == ["a_clip", "b_clip"]                              # warm-up
+    assert calls[2:10] == ["a_clip", "b_clip", "b_clip", "a_clip"] * 2    # A B, B A, ...
+    assert calls[10:] == ["a_step", "b_step"] + ["a_step", "b_step", "b_step", "a_step"] * 2
+    assert out["pairs"] == 4
+    assert abs(out["latency_ratio_p50"] - 1.5) < 1e-12
+    assert abs(out["stream_latency_ratio_p50"] - 1.2) < 1e-12
+    # medians of each side: clip pairs ran at speeds 1.5^1..1.5^4 (1.5^0 was the warm-up)
+    assert abs(out["infer_ms_p50"] - 1e3 * 3.0 * (1.5 ** 2 + 1.5 ** 3) / 2) < 1e-6
+    assert abs(out["baseline_infer_ms_p50"] - 1e3 * 2.0 * (1.5 ** 2 + 1.5 ** 3) / 2) < 1e-6
+
+
+def test_bench_cli_rejects_a_latency_baseline_on_other_scenes(capsys):
+    import argparse
+
+    p = argparse.ArgumentParser()
+    pb.add_bench_arguments(p)
+    args = p.parse_args(["--config", "pangumotion", "--latency-baseline", "realmotion",
+                         "--latency-baseline-set", "data.agent_radius=100"])
+    called = []
+    assert pb.bench_cli(args, lambda *a, **k: called.append(k)) == 2 and not called
+    assert "data.agent_radius" in capsys.readouterr().err
+    args = p.parse_args(["--config", "tiny", "--latency-baseline", "tiny",
+                         "--latency-baseline-set", "llm.kind=none"])
+    seen = {}
+
+    def fake(cfg, **kw):
+        seen.update(kw)
+        return {k: 1.0 for k in pb.BENCH_KEYS}
+
+    assert pb.bench_cli(args, fake) == 0
+    assert seen["latency_baseline"].llm.kind == "none"
+
+
 def test_tokens_padded_fraction_and_wide_batch():
     cfg = load_config("tiny")
     w = pb.wide_batch(cfg, 8)
@@ -466,9 +515,16 @@ def test_jax_clip_loss_trim_last_same_losses():
 def test_torch_run_bench_tiny():
     from pmtorch.bench import run_bench
 
-    r = run_bench(_tiny(SMALL, pack_tokens=True), batch=2, steps=1, synthetic=2, quick=True)
+    base = load_config("tiny", list(SMALL) + ["llm.kind=none"])
+    r = run_bench(_tiny(SMALL, pack_tokens=True), batch=2, steps=1, synthetic=2, quick=True,
+                  latency_baseline=base)
     _check_report(r, compiled=False)
     assert r["pack_tokens"] and "fast_packed" in r["llm_block"]
+    p = r["paired_latency"]
+    assert p["config"] == "tiny" and p["pairs"] == 1
+    for k in ("infer_ms_p50", "baseline_infer_ms_p50", "latency_ratio_p50", "stream_step_ms_p50",
+              "baseline_stream_step_ms_p50", "stream_latency_ratio_p50"):
+        assert p[k] > 0, k
 
 
 @pytest.mark.slow  # XLA compiles the train step
@@ -478,8 +534,14 @@ def test_jax_run_bench_tiny():
     from pmjax.bench import run_bench
 
     # rbg dropout keys: the train step compiles ~3x faster than with threefry (same shapes)
-    r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True, prng_impl="rbg")
+    base = load_config("tiny", list(SMALL) + ["llm.kind=none"])
+    r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True, prng_impl="rbg",
+                  latency_baseline=base)
     _check_report(r, compiled=True)
+    p = r["paired_latency"]
+    assert p["config"] == "tiny" and p["pairs"] == 1
+    assert all(p[k] > 0 for k in ("infer_ms_p50", "baseline_infer_ms_p50", "latency_ratio_p50",
+                                  "stream_latency_ratio_p50"))
     # in-process after other tests: JAX is initialised, so only the malloc part can apply
     assert r["cpu_async_dispatch"].startswith(("off (tuned)", "on (")), r["cpu_async_dispatch"]
     assert r["malloc"].startswith(("tuned", "off", "skipped", "partial")), r["malloc"]

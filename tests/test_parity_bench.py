@@ -149,3 +149,24 @@ def test_format_report_lists_every_key():
     text = parb.format_report(m)
     for k in pb.BENCH_KEYS + ("train_over_upstream", "llm_over_matmul_dtype", "jax/torch"):
         assert k in text, k
+
+
+def test_twin_ratios_prefer_the_paired_latency():
+    """A report with paired_latency (both clips timed alternately in the model's process): its
+    median per-pair ratio is the goal's latency_ratio; the separate runs' ratio is kept."""
+    r = _report(infer_ms_p50=150.0, stream_step_ms_p50=50.0,
+                paired_latency={"config": "realmotion", "latency_ratio_p50": 1.1,
+                                "stream_latency_ratio_p50": 1.05, "pairs": 10})
+    base = _report(infer_ms_p50=100.0, stream_step_ms_p50=40.0)
+    g = parb.twin_ratios("torch", r, 200.0, base)
+    assert g["latency_ratio"] == 1.1 and g["stream_latency_ratio"] == 1.05
+    assert math.isclose(g["latency_ratio_separate"], 1.5)
+    assert math.isclose(g["stream_latency_ratio_separate"], 1.25)
+    assert "10 per-pair" in g["latency_source"]
+    assert parb.twin_ratios("torch", _report(infer_ms_p50=150.0), 200.0, base)[
+        "latency_source"] == parb.LATENCY_SEPARATE
+    argv = parb.child_argv("torch", "pangumotion", [], 8, 8, None, False, "/o.json",
+                           ("realmotion", ["data.radius=100"]))
+    assert argv[argv.index("--latency-baseline") + 1] == "realmotion"
+    assert argv[argv.index("--latency-baseline-set") + 1] == "data.radius=100"
+    assert "--latency-baseline" not in parb.child_argv("torch", "tiny", [], 2, 1, None, False, "/o")
