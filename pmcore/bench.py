@@ -31,6 +31,7 @@ __all__ = [
     "tokens_padded_fraction",
     "token_counts", "llm_flops", "CycledDataset", "anchor_dataset", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
     "bench_config", "add_bench_arguments", "bench_cli", "write_json_report", "shapes_over_steps",
+    "paired_latency", "latency_ms", "paired_against", "scratch_dir",
     "UPSTREAM_TRAIN_SAMPLES_PER_S", "UPSTREAM_MATMUL_GFLOPS_PER_S", "UPSTREAM_TRAIN_PER_MATMUL",
     "UPSTREAM_INFER_MS", "GOAL_TRAIN_OVER_UPSTREAM", "GOAL_LLM_OVER_MATMUL", "GOAL_LATENCY_RATIO",
     "GOAL_LOADER_OVER_TRAIN",
@@ -117,6 +118,21 @@ def paired_latency(a: tuple[Callable, Callable], b: tuple[Callable, Callable], r
         out[f"baseline_{name}"] = statistics.median(tb) * 1e3
         out[ratio] = statistics.median(x / y for x, y in zip(ta, tb))
     return out
+
+
+def latency_ms(fns: tuple[Callable, Callable], repeat: int) -> tuple[float, float]:
+    """(clip ms, stream step ms): the medians of a twin's `_latency_fns` pair, timed apart."""
+    return (time_calls(fns[0], repeat)["median_s"] * 1e3,
+            time_calls(fns[1], repeat)["median_s"] * 1e3)
+
+
+def paired_against(model, base_cfg: Config, arrays: dict, repeat: int, build_model,
+                   latency_fns) -> dict:
+    """`paired_latency` of `model` against a model that a twin's `build_model` makes from
+    `base_cfg` (seed 0), both through the twin's `latency_fns(model, arrays)`."""
+    base = build_model(bench_config(base_cfg), seed=0)
+    out = paired_latency(latency_fns(model, arrays), latency_fns(base, arrays), repeat)
+    return {"config": base_cfg.name, **out}
 
 
 def peak_rss_mb() -> float:

@@ -89,16 +89,12 @@ def _latency_fns(model, arrays: dict):
 
 def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
     """(three-frame clip ms, one sub-scene with memory ms), eval, medians (compiled first)."""
-    clip, stream = _latency_fns(model, arrays)
-    return (pb.time_calls(clip, repeat)["median_s"] * 1e3,
-            pb.time_calls(stream, repeat)["median_s"] * 1e3)
+    return pb.latency_ms(_latency_fns(model, arrays), repeat)
 
 
 def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
     """pmcore.bench.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
-    base = build_model(pb.bench_config(base_cfg), seed=0)
-    out = pb.paired_latency(_latency_fns(model, arrays), _latency_fns(base, arrays), repeat)
-    return {"config": base_cfg.name, **out}
+    return pb.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
 
 
 def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
