@@ -15,9 +15,11 @@ real tokens (padded positions of the result are zero when packing):
   torch.autocast, the residual stream, norms and softmax stay float32.
 - On CPU with oneDNN (`prepack_available`), the frozen matrices in bfloat16 are also kept
   pre-packed in oneDNN's blocked layout, W for the forward and W^T for the input gradient
-  (`FrozenMatrix`), so a product does not re-layout the weight on every call: 1.2-1.7x faster
-  at the few-hundred-row products of batch-1 inference and of the last frame (the same
-  values: oneDNN computes the plain bfloat16 `F.linear` too). `PM_PREPACK=0` turns it off.
+  (`FrozenMatrix`), so a product does not re-layout the weight on every call: the products
+  alone run 1.2-1.7x faster at the 27-160 rows of batch-1 inference and of the last frame,
+  the same at 640 rows; in the whole model the gain is within this machine's noise
+  (docs/PERFORMANCE.md, item 14). The same values: oneDNN computes the plain bfloat16
+  `F.linear` too. `PM_PREPACK=0` turns it off.
 
 Shape letters: B batch, S tokens per scene, T packed tokens, H hidden, Hq / Hkv query / key-value
 heads, r = Hq / Hkv, Dh head dim.
@@ -30,7 +32,7 @@ import os
 import torch
 import torch.nn.functional as F
 
-__all__ = ["pack_plan", "pack", "unpack", "fast_llm", "cast_weights", "FrozenMatrix",
+__all__ = ["pack_plan", "pack", "unpack", "fast_llm", "cast_weights", "FrozenMatrix", "lin",
            "prepack_available"]
 
 _MATRICES = ("q", "k", "v", "o", "gate", "up", "down")
