@@ -17,7 +17,7 @@ time per step, 15-25 % of the step on the 2-vCPU machine (docs/PERFORMANCE.md, i
 
 The dispatch setting only takes effect if no JAX backend has been initialised yet, so the
 CLIs call this first; a library user calls it before touching JAX arrays. `PM_MALLOC_TUNE=0`
-turns both off. Accelerator programs are unaffected (their buffers live on the device).
+turns both off; where malloc cannot be tuned (not Linux / glibc) dispatch stays on too. Accelerator programs are unaffected (their buffers live on the device).
 """
 
 from __future__ import annotations
@@ -31,8 +31,9 @@ _status: dict | None = None
 
 def tune_host() -> dict:
     """Applies the settings once per process; returns {"malloc": ..., "cpu_async_dispatch": ...}
-    (what pmcore.malloc reported; "off (tuned)", "on (PM_MALLOC_TUNE=0)" or "on (a JAX backend
-    was initialised before tune_host)")."""
+    (what pmcore.malloc reported; "off (tuned)", "on (PM_MALLOC_TUNE=0)", "on (malloc tuning
+    skipped)" where pmcore.malloc could not tune (not Linux / glibc: then sync dispatch would
+    only cost overlap) or "on (a JAX backend was initialised before tune_host)")."""
     global _status
     if _status is None:
         from pmcore.malloc import OFF_STATUS, tune_malloc
@@ -40,6 +41,8 @@ def tune_host() -> dict:
         malloc = tune_malloc()
         if malloc == OFF_STATUS:
             dispatch = "on (PM_MALLOC_TUNE=0)"
+        elif malloc.startswith("skipped"):   # not glibc: the calling thread's arena buys nothing
+            dispatch = "on (malloc tuning skipped)"
         elif _backends_initialized():
             dispatch = "on (a JAX backend was initialised before tune_host)"
         else:

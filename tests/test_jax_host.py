@@ -62,3 +62,24 @@ def test_too_late_and_opt_out_leave_dispatch_alone():
     off = _probe("tuned", {"PM_MALLOC_TUNE": "0"})
     assert off["status"] == {"malloc": "off (PM_MALLOC_TUNE=0)", "cpu_async_dispatch": "on (PM_MALLOC_TUNE=0)"}
     assert off["faults"] > 0.9 * off["temp"] // 4096
+
+
+def test_dispatch_stays_on_where_malloc_could_not_be_tuned(monkeypatch):
+    """Off glibc (pmcore.malloc says "skipped") the calling thread's arena buys nothing, so
+    tune_host leaves JAX's async dispatch alone; with malloc tuned it turns it off."""
+    import jax
+
+    import pmcore.malloc
+    from pmjax import host
+
+    updates = []
+    monkeypatch.setattr(jax.config, "update", lambda *a: updates.append(a))
+    monkeypatch.setattr(host, "_backends_initialized", lambda: False)
+    for malloc, dispatch, calls in (
+            ("skipped: not Linux (darwin)", "on (malloc tuning skipped)", []),
+            ("tuned (M_MMAP_MAX=0)", "off (tuned)", [("jax_cpu_enable_async_dispatch", False)])):
+        monkeypatch.setattr(host, "_status", None)
+        monkeypatch.setattr(pmcore.malloc, "tune_malloc", lambda m=malloc: m)
+        updates.clear()
+        assert host.tune_host() == {"malloc": malloc, "cpu_async_dispatch": dispatch}
+        assert updates == calls
