@@ -133,6 +133,11 @@ def _ratio(a, b):
     return None
 
 
+LATENCY_SEPARATE = "separate processes: the model's infer_ms_p50 / its counterpart run's"
+LATENCY_PAIRED = ("paired in the model's process: median of {n} per-pair ratios, the two clips "
+                  "timed alternately (paired_latency)")
+
+
 def twin_ratios(twin: str, r: dict, torch_matmul: float | None, base: dict | None = None) -> dict:
     """The goal ratios of one twin's report `r` (see the module doc); `base`: its RealMotion run."""
     dtype = r.get("compute_dtype", "float32")
@@ -162,11 +167,6 @@ def twin_ratios(twin: str, r: dict, torch_matmul: float | None, base: dict | Non
                    latency_goal=pb.GOAL_LATENCY_RATIO,
                    latency_source=LATENCY_PAIRED.format(n=paired.get("pairs")))
     return out
-
-
-LATENCY_SEPARATE = "separate processes: the model's infer_ms_p50 / its counterpart run's"
-LATENCY_PAIRED = ("paired in the model's process: median of {n} per-pair ratios, the two clips "
-                  "timed alternately (paired_latency)")
 
 
 def _torch_matmul_here(n: int) -> float:

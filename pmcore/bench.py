@@ -101,7 +101,8 @@ def paired_latency(a: tuple[Callable, Callable], b: tuple[Callable, Callable], r
     "latency_ratio_p50", "stream_step_ms_p50", "baseline_stream_step_ms_p50",
     "stream_latency_ratio_p50", "pairs"}.
     """
-    out = {"pairs": max(1, repeat)}
+    pairs = max(1, repeat)
+    out = {"pairs": pairs}
     for i, (name, ratio) in enumerate((("infer_ms_p50", "latency_ratio_p50"),
                                        ("stream_step_ms_p50", "stream_latency_ratio_p50"))):
         fa, fb = a[i], b[i]
@@ -109,7 +110,7 @@ def paired_latency(a: tuple[Callable, Callable], b: tuple[Callable, Callable], r
             fa()
             fb()
         ta, tb = [], []
-        for k in range(max(1, repeat)):
+        for k in range(pairs):
             for f, acc in (((fa, ta), (fb, tb)) if k % 2 == 0 else ((fb, tb), (fa, ta))):
                 t0 = clock()
                 f()

@@ -17,7 +17,8 @@ time per step, 15-25 % of the step on the 2-vCPU machine (docs/PERFORMANCE.md, i
 
 The dispatch setting only takes effect if no JAX backend has been initialised yet, so the
 CLIs call this first; a library user calls it before touching JAX arrays. `PM_MALLOC_TUNE=0`
-turns both off; where malloc cannot be tuned (not Linux / glibc) dispatch stays on too. Accelerator programs are unaffected (their buffers live on the device).
+turns both off; where malloc cannot be tuned (not Linux / glibc) dispatch stays on too.
+Accelerator programs are unaffected (their buffers live on the device).
 """
 
 from __future__ import annotations

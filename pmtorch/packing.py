@@ -90,7 +90,6 @@ class FrozenMatrix:
         self.w = w
         self.fwd = torch.ops.mkldnn._reorder_linear_weight(w, None)
         self.bwd = torch.ops.mkldnn._reorder_linear_weight(w.t().contiguous(), None)
-        self.shape = w.shape
 
 
 def lin(x: torch.Tensor, w, bias: torch.Tensor | None = None) -> torch.Tensor:
