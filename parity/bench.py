@@ -42,10 +42,11 @@ import time
 from pathlib import Path
 
 from pmcore import bench as pb
+from pmcore.cpu import cpu_info, describe
 
 __all__ = ["TWINS", "BenchError", "add_bench_parser", "child_argv", "run_twin", "counterpart",
-           "twin_ratios", "torch_matmul_probe", "matmul_denominators", "run_parity_bench",
-           "format_report", "main_bench"]
+           "twin_ratios", "cpu_notes", "torch_matmul_probe", "matmul_denominators",
+           "run_parity_bench", "format_report", "main_bench"]
 
 TWINS = ("jax", "torch")
 PROBE_SOURCE = "torch probes before and after each twin's run (their mean per twin)"
@@ -167,6 +168,20 @@ def twin_ratios(twin: str, r: dict, torch_matmul: float | None, base: dict | Non
                    latency_goal=pb.GOAL_LATENCY_RATIO,
                    latency_source=LATENCY_PAIRED.format(n=paired.get("pairs")))
     return out
+
+
+def cpu_notes(info: dict, compute_dtype: str | None) -> list[str]:
+    """What this CPU means for reading the goals: the anchors' CPU class, native bfloat16."""
+    notes = []
+    if info.get("anchor_class") is False:
+        notes.append(f"cpu: {describe(info)} is not the anchors' CPU class (ANCHORS.md: "
+                     "Sapphire Rapids, AVX-512 with AMX); train_over_upstream divides by this "
+                     "CPU's own torch fp32 matmul, so it compares how near each twin runs to "
+                     "this CPU's matmul with how near upstream ran to that CPU's, not speeds")
+    if compute_dtype == "bfloat16" and info.get("native_bf16") is False:
+        notes.append("cpu: no native bfloat16 (neither AVX-512 BF16 nor AMX): torch emulates "
+                     "bfloat16 products, so the bfloat16 goals cannot be judged on this CPU")
+    return notes
 
 
 def _torch_matmul_here(n: int) -> float:
@@ -293,6 +308,9 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
         merged["ratios"] = {k: _ratio(reports["jax"].get(k), reports["torch"].get(k))
                             for k in pb.BENCH_KEYS}
     merged["upstream_train_per_matmul"] = pb.UPSTREAM_TRAIN_PER_MATMUL
+    merged["cpu"] = cpu_info()
+    merged["cpu_notes"] = cpu_notes(merged["cpu"],
+                                    cfg.llm.compute_dtype if cfg.llm.enabled else None)
     merged.update(loadavg_1m_start=load0, loadavg_1m_end=os.getloadavg()[0],
                   started_utc=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
                   wall_s=time.time() - t_start)
@@ -324,6 +342,8 @@ def format_report(m: dict) -> str:
     lines = [f"parity bench: {m['config']} B={m['batch']} steps={m['steps']} {m['source']}; "
              f"load 1m {m['loadavg_1m_start']:.2f} -> {m['loadavg_1m_end']:.2f}; "
              f"{m['wall_s']:.0f} s"]
+    if m.get("cpu"):
+        lines.append(f"cpu: {describe(m['cpu'])}")
     lines += _table(m["twins"], twins, both)
     if m.get("baseline"):
         b = m["baseline"]
@@ -351,6 +371,7 @@ def format_report(m: dict) -> str:
     for t, g in m["goals"].items():
         if g.get("latency_source"):
             lines.append(f"latency_ratio ({t}): {g['latency_source']}")
+    lines += m.get("cpu_notes", [])
     for run, err in m["errors"].items():
         lines.append(f"ERROR {run}: {err.splitlines()[0]}")
     return "\n".join(lines)

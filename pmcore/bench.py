@@ -24,6 +24,7 @@ import numpy as np
 
 from .batching import BatchLoader, collate
 from .config import Config, DataConfig, LLMConfig
+from .cpu import cpu_info
 
 __all__ = [
     "ANCHOR_IDS", "ANCHOR_ORDER", "SHARED_SAMPLES", "BENCH_KEYS", "time_calls", "peak_rss_mb",
@@ -31,7 +32,8 @@ __all__ = [
     "tokens_padded_fraction",
     "token_counts", "llm_flops", "CycledDataset", "anchor_dataset", "numpy_matmul_gflops", "synthetic_dataset", "loader_throughput",
     "bench_config", "add_bench_arguments", "bench_cli", "write_json_report", "shapes_over_steps",
-    "paired_latency", "latency_ms", "paired_against", "scratch_dir",
+    "paired_latency", "latency_ms", "paired_against", "scratch_dir", "fit_matmul_size",
+    "MATMUL_BUDGET_S",
     "UPSTREAM_TRAIN_SAMPLES_PER_S", "UPSTREAM_MATMUL_GFLOPS_PER_S", "UPSTREAM_TRAIN_PER_MATMUL",
     "UPSTREAM_INFER_MS", "GOAL_TRAIN_OVER_UPSTREAM", "GOAL_LLM_OVER_MATMUL", "GOAL_LATENCY_RATIO",
     "GOAL_LOADER_OVER_TRAIN",
@@ -299,6 +301,24 @@ def llm_flops(cfg: LLMConfig, tokens: int, attn_pairs: int) -> float:
     return float(len(cfg.layers) * (per_token * tokens + per_pair * attn_pairs))
 
 
+# Seconds the timed calls of one matmul reading may take: on a CPU without native bfloat16
+# torch.mm in bfloat16 runs at ~1 GFLOP/s (seventh session, AMD EPYC with AVX2 only), and
+# 13 calls of 2048^3 would have taken minutes.
+MATMUL_BUDGET_S = 20.0
+
+
+def fit_matmul_size(n: int, seconds: Callable[[int], float], calls: int,
+                    budget_s: float = MATMUL_BUDGET_S, smallest: int = 256) -> int:
+    """The largest of n, n/2, n/4, ... (not below `smallest`) whose `calls` (n, n) products are
+    expected to fit in `budget_s`, judged from `seconds(smallest)` (one product, after one
+    untimed call) and cubic growth. On any machine with fast kernels this is n itself."""
+    seconds(smallest)
+    per = seconds(smallest)
+    while n > smallest and calls * per * (n / smallest) ** 3 > budget_s:
+        n //= 2
+    return max(n, smallest)
+
+
 def numpy_matmul_gflops(n: int = 2048, repeat: int = 5) -> float:
     """fp32 (n, n) @ (n, n) with NumPy's BLAS: GFLOP/s of the median call."""
     rng = np.random.default_rng(0)
@@ -397,8 +417,9 @@ def shapes_over_steps(dataset, cfg, batch: int, steps: int = 200, seed: int = 0)
 
 def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
                  load_start: float, t_start: float) -> dict:
-    """The report keys both twins' benches share: what ran, on which padded shape, under
-    which machine load, and for how long (wall clock since `t_start`)."""
+    """The report keys both twins' benches share: what ran, on which padded shape, on which CPU
+    (pmcore.cpu.cpu_info: its figures compare with another run's only on the same kind of CPU),
+    under which machine load, and for how long (wall clock since `t_start`)."""
     meta = {
         "config": cfg.name, "llm_kind": cfg.llm.kind, "compute_dtype": cfg.llm.compute_dtype,
         "pack_tokens": cfg.llm.pack_tokens, "batch": batch, "steps": steps, "source": source,
@@ -406,6 +427,7 @@ def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
         "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0],
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
         "wall_s": time.time() - t_start,
+        "cpu": cpu_info(),
     }
     if not cfg.llm.enabled:
         meta["llm_note"] = "llm.kind = none: no LLM block"

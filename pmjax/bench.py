@@ -26,17 +26,32 @@ from .model import build_model
 from .packing import fast_llm, store_frozen
 
 
-__all__ = ["run_bench", "matmul_gflops", "llm_block_bench", "forward_fns",
+__all__ = ["run_bench", "matmul_gflops", "matmul_size", "llm_block_bench", "forward_fns",
            "compiled_shapes"]
 
 
-def matmul_gflops(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> float:
-    """jnp.matmul of (n, n) normal matrices under jit, 3 warm-ups, median: GFLOP/s."""
+def _product(n: int, dtype):
     ka, kb = jax.random.split(jax.random.key(0))
     a = jax.random.normal(ka, (n, n)).astype(dtype)
     b = jax.random.normal(kb, (n, n)).astype(dtype)
     mm = jax.jit(jnp.matmul)
-    t = pb.time_calls(lambda: mm(a, b).block_until_ready(), repeat, warmup=3)["median_s"]
+    return lambda: mm(a, b).block_until_ready()
+
+
+def matmul_size(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> int:
+    """n, or a smaller power-of-two fraction of it where `repeat + 3` products of n would take
+    longer than pmcore.bench.MATMUL_BUDGET_S (a slow bfloat16 dot on some CPU)."""
+    def seconds(m):
+        fn = _product(m, dtype)
+        fn()                                    # compile
+        return pb.time_calls(fn, 1, warmup=0)["median_s"]
+
+    return pb.fit_matmul_size(n, seconds, repeat + 3)
+
+
+def matmul_gflops(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> float:
+    """jnp.matmul of (n, n) normal matrices under jit, 3 warm-ups, median: GFLOP/s."""
+    t = pb.time_calls(_product(n, dtype), repeat, warmup=3)["median_s"]
     return 2.0 * n ** 3 / t / 1e9
 
 
@@ -218,6 +233,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     chosen = llm.get(way, {})
     loader = pb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
     mm = 512 if quick else 2048
+    mm_bf16 = matmul_size(mm, jnp.bfloat16)
     report = {
         "train_samples_per_s": batch / train["median_s"],
         "train_step_ms_p50": train["median_s"] * 1e3,
@@ -230,9 +246,9 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
         "llm_block": llm,
         "matmul_gflops_per_s": matmul_gflops(mm),
-        "matmul_bf16_gflops_per_s": matmul_gflops(mm, dtype=jnp.bfloat16),
+        "matmul_bf16_gflops_per_s": matmul_gflops(mm_bf16, dtype=jnp.bfloat16),
         "numpy_matmul_gflops_per_s": pb.numpy_matmul_gflops(mm),
-        "matmul_n": mm,
+        "matmul_n": mm, "matmul_bf16_n": mm_bf16,
         "tokens_padded_fraction": pb.tokens_padded_fraction(batch_np),
         "loader_samples_per_s": loader["samples_per_s"],
         "loader_shapes": loader["shapes"],

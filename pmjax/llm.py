@@ -13,6 +13,7 @@ from flax import nnx
 
 from pmcore.config import LLMConfig
 from pmcore.llm_weights import LLMWeightsError, expected_llm_shapes
+from pmjax.host import emulated_bf16_warning
 from pmjax.layers import Attention, Frozen, linear
 
 __all__ = ["RMSNorm", "SwiGLU", "DecoderLayer", "LLMStack", "load_llm_tensors"]
@@ -83,6 +84,8 @@ class LLMStack(nnx.Module):
         self.compute_dtype = cfg.compute_dtype
         self.pack_tokens = cfg.pack_tokens
         _freeze_all(self)
+        if cfg.compute_dtype == "bfloat16":
+            emulated_bf16_warning(jax.default_backend())
 
     def __call__(self, x, kv_valid=None, taps: dict | None = None, n_query: int | None = None):
         """x (B, S, H), kv_valid (B, S) -> (B, S, H). n_query: only the outputs of the first

@@ -26,7 +26,7 @@ from .optim import make_optimizer
 from .packing import fast_llm
 from .train import DistInfo, train_step, wrap_model
 
-__all__ = ["run_bench", "set_threads", "matmul_gflops", "llm_block_bench"]
+__all__ = ["run_bench", "set_threads", "matmul_gflops", "matmul_size", "llm_block_bench"]
 
 
 def set_threads(n: int | None = None) -> int:
@@ -36,13 +36,26 @@ def set_threads(n: int | None = None) -> int:
     return n
 
 
-def matmul_gflops(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> float:
-    """torch.mm(a, b, out=c) on (n, n) randn matrices, 3 warm-ups, median: GFLOP/s."""
+def _product(n: int, dtype):
     g = torch.Generator().manual_seed(0)
     a = torch.randn(n, n, generator=g).to(dtype)
     b = torch.randn(n, n, generator=g).to(dtype)
     c = torch.empty(n, n, dtype=dtype)
-    t = pb.time_calls(lambda: torch.mm(a, b, out=c), repeat, warmup=3)["median_s"]
+    return lambda: torch.mm(a, b, out=c)
+
+
+def matmul_size(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> int:
+    """n, or a smaller power-of-two fraction of it where `repeat + 3` products of n would take
+    longer than pmcore.bench.MATMUL_BUDGET_S (bfloat16 on a CPU without native bfloat16)."""
+    def seconds(m):
+        return pb.time_calls(_product(m, dtype), 1, warmup=0)["median_s"]
+
+    return pb.fit_matmul_size(n, seconds, repeat + 3)
+
+
+def matmul_gflops(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> float:
+    """torch.mm(a, b, out=c) on (n, n) randn matrices, 3 warm-ups, median: GFLOP/s."""
+    t = pb.time_calls(_product(n, dtype), repeat, warmup=3)["median_s"]
     return 2.0 * n ** 3 / t / 1e9
 
 
@@ -169,6 +182,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     chosen = llm.get(way, {})
     loader = pb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
     mm = 512 if quick else 2048
+    mm_bf16 = matmul_size(mm, torch.bfloat16)
     report = {
         "train_samples_per_s": batch / train_t["median_s"],
         "train_step_ms_p50": train_t["median_s"] * 1e3,
@@ -181,8 +195,8 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
         "llm_block": llm,
         "matmul_gflops_per_s": matmul_gflops(mm),
-        "matmul_bf16_gflops_per_s": matmul_gflops(mm, dtype=torch.bfloat16),
-        "matmul_n": mm,
+        "matmul_bf16_gflops_per_s": matmul_gflops(mm_bf16, dtype=torch.bfloat16),
+        "matmul_n": mm, "matmul_bf16_n": mm_bf16,
         "tokens_padded_fraction": pb.tokens_padded_fraction(arrays_batch),
         "loader_samples_per_s": loader["samples_per_s"],
         "loader_shapes": loader["shapes"],

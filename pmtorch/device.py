@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import contextlib
 import os
+import warnings
 
 import torch
 
+from pmcore.cpu import bf16_note
+
 __all__ = ["DeviceError", "npu_status", "select_device", "distributed_backend", "llm_autocast",
-           "device_for_rank"]
+           "device_for_rank", "emulated_bf16_warning"]
 
 _NPU_FIX = ("install torch-npu matching torch 2.13 (`pip install 'pangumotion[npu]'`) and source "
             "the CANN toolkit (`source /usr/local/Ascend/ascend-toolkit/set_env.sh`), or pass "
@@ -97,10 +100,31 @@ def distributed_backend(device: torch.device | str) -> str:
     return {"npu": "hccl", "cuda": "nccl"}.get(kind, "gloo")
 
 
+_bf16_warned = False
+
+
+def emulated_bf16_warning(device: torch.device | str, info: dict | None = None) -> str | None:
+    """Warns (UserWarning, once per process unless `info` is given) when the frozen block is
+    to compute in bfloat16 on a CPU without native bfloat16 (pmcore.cpu.bf16_note): torch then
+    emulates the products (F.linear ~20 GFLOP/s, torch.mm ~1 GFLOP/s on an AVX2-only AMD EPYC,
+    against ~170 in float32). Returns the message, or None where there is nothing to say."""
+    global _bf16_warned
+    if torch.device(device).type != "cpu" or (info is None and _bf16_warned):
+        return None
+    if info is None:
+        _bf16_warned = True
+    note = bf16_note(info)
+    if note:
+        warnings.warn(note, stacklevel=3)
+    return note
+
+
 def llm_autocast(device: torch.device | str, dtype: str = "float32"):
-    """The context the frozen LLM block runs in: a no-op for float32, bf16 autocast otherwise."""
+    """The context the frozen LLM block runs in: a no-op for float32, bf16 autocast otherwise
+    (with `emulated_bf16_warning` on a CPU that lacks native bfloat16)."""
     if dtype == "float32":
         return contextlib.nullcontext()
     if dtype != "bfloat16":
         raise ValueError(f"llm.compute_dtype must be float32 or bfloat16, got {dtype!r}")
+    emulated_bf16_warning(device)
     return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16)

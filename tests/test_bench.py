@@ -12,6 +12,7 @@ import pytest
 
 from pmcore import bench as pb
 from pmcore.config import load_config
+from pmcore.cpu import cpu_info
 from pmcore.llm_weights import random_llm_weights
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
@@ -41,6 +42,10 @@ def _check_report(r: dict, compiled: bool):
         else:
             assert r[k] is not None and r[k] > 0, (k, r[k])
     assert 0 < r["tokens_padded_fraction"] < 1
+    # the bf16 matmul reading shrinks only where bfloat16 is slow: n / 2^k, never above n
+    n, n16 = r["matmul_n"], r["matmul_bf16_n"]
+    assert 256 <= n16 <= n and n % n16 == 0 and (n // n16) & (n // n16 - 1) == 0
+    assert r["cpu"] == cpu_info()           # the CPU the figures were taken on
 
 
 # ------------------------------------------------------------------ helpers (framework-free)
