@@ -20,6 +20,11 @@ real tokens (padded positions of the result are zero when packing):
   the same at 640 rows; in the whole model the gain is within this machine's noise
   (docs/PERFORMANCE.md, item 14). The same values: oneDNN computes the plain bfloat16
   `F.linear` too. `PM_PREPACK=0` turns it off.
+- In float32 the frozen matrices are pre-packed for the forward too (`FrozenMatrix(w,
+  grad=False)`), used only without gradient at no more than FP32_PACKED_MAX_ROWS rows (batch-1
+  inference: ~88 tokens a frame, the last frame's ~27 agent queries), where oneDNN's packed
+  product beats MKL's sgemm (1.6-1.8x at 27 rows, 1.04-1.28x at 88, none from ~160 rows on:
+  docs/PERFORMANCE.md, item 16); training and larger batches keep MKL through `F.linear`.
 
 Shape letters: B batch, S tokens per scene, T packed tokens, H hidden, Hq / Hkv query / key-value
 heads, r = Hq / Hkv, Dh head dim.
@@ -36,6 +41,8 @@ __all__ = ["pack_plan", "pack", "unpack", "fast_llm", "cast_weights", "FrozenMat
            "prepack_available"]
 
 _MATRICES = ("q", "k", "v", "o", "gate", "up", "down")
+# float32: the pre-packed forward is used up to this many rows (the products' rows: tokens)
+FP32_PACKED_MAX_ROWS = 128
 
 
 def pack_plan(kv_valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -57,15 +64,18 @@ def unpack(y: torch.Tensor, index: torch.Tensor, B: int, S: int) -> torch.Tensor
 
 
 def prepack_available(device: torch.device, dtype: torch.dtype) -> bool:
-    """Whether the frozen matrices are kept pre-packed for oneDNN: CPU, bfloat16 with oneDNN's
-    bfloat16 kernels (AMX / AVX-512 BF16), the private mkldnn ops present (they are in every
-    CPU build of torch 2.x with oneDNN), and PM_PREPACK not "0". In float32 torch's MKL sgemm
-    is as fast at the block's sizes, so float32 keeps `F.linear`."""
-    if device.type != "cpu" or dtype != torch.bfloat16 or os.environ.get("PM_PREPACK") == "0":
+    """Whether the frozen matrices are kept pre-packed for oneDNN: CPU, the private mkldnn ops
+    present (they are in every CPU build of torch 2.x with oneDNN), PM_PREPACK not "0", and
+    for bfloat16 oneDNN's bfloat16 kernels (AMX / AVX-512 BF16). float32 packs only the
+    forward, for few-row products without gradient (`lin`)."""
+    if device.type != "cpu" or dtype not in (torch.bfloat16, torch.float32) or \
+            os.environ.get("PM_PREPACK") == "0":
         return False
     ops = torch.ops.mkldnn
-    return bool(torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise")
-                and hasattr(ops, "_reorder_linear_weight") and ops._is_mkldnn_bf16_supported())
+    if not (torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise")
+            and hasattr(ops, "_reorder_linear_weight")):
+        return False
+    return dtype == torch.float32 or bool(ops._is_mkldnn_bf16_supported())
 
 
 class _PackedLinear(torch.autograd.Function):
@@ -84,19 +94,33 @@ class _PackedLinear(torch.autograd.Function):
 
 class FrozenMatrix:
     """A frozen (out, in) weight `w` for `lin`, with its oneDNN pre-packed forms: `fwd` packs
-    w (x -> x w^T), `bwd` packs w^T (the input gradient g -> g w)."""
+    w (x -> x w^T), `bwd` packs w^T (the input gradient g -> g w). grad=False (float32): only
+    the forward is packed, on first use (a training run, which never takes it, holds no packed
+    copy), and `bwd` is None."""
 
-    def __init__(self, w: torch.Tensor):
+    def __init__(self, w: torch.Tensor, grad: bool = True):
         self.w = w
-        self.fwd = torch.ops.mkldnn._reorder_linear_weight(w, None)
-        self.bwd = torch.ops.mkldnn._reorder_linear_weight(w.t().contiguous(), None)
+        self._fwd = torch.ops.mkldnn._reorder_linear_weight(w, None) if grad else None
+        self.bwd = torch.ops.mkldnn._reorder_linear_weight(w.t().contiguous(), None) if grad else None
+
+    @property
+    def fwd(self) -> torch.Tensor:
+        if self._fwd is None:
+            self._fwd = torch.ops.mkldnn._reorder_linear_weight(self.w, None)
+        return self._fwd
 
 
 def lin(x: torch.Tensor, w, bias: torch.Tensor | None = None) -> torch.Tensor:
-    """F.linear(x, w, bias) for a plain weight or a FrozenMatrix."""
+    """F.linear(x, w, bias) for a plain weight or a FrozenMatrix. A forward-only FrozenMatrix
+    (float32) takes the packed product only without gradient and at no more than
+    FP32_PACKED_MAX_ROWS rows; otherwise F.linear on its plain weight."""
     if not isinstance(w, FrozenMatrix):
         return F.linear(x, w, bias)
-    if x.requires_grad and torch.is_grad_enabled():
+    grad = x.requires_grad and torch.is_grad_enabled()
+    if w.bwd is None:
+        if grad or x.numel() > FP32_PACKED_MAX_ROWS * x.shape[-1]:
+            return F.linear(x, w.w, bias)
+    elif grad:
         return _PackedLinear.apply(x, w.fwd, w.bwd, bias)
     return torch.ops.mkldnn._linear_pointwise(x, w.fwd, bias, "none", [], "")
 
@@ -104,11 +128,12 @@ def lin(x: torch.Tensor, w, bias: torch.Tensor | None = None) -> torch.Tensor:
 def cast_weights(stack, dtype: torch.dtype, device: torch.device | None = None) -> list[dict]:
     """Per layer, the frozen tensors in `dtype` (norm weights stay float32); cast once, cached
     on the stack and refreshed when a weight's version counter changes (load_tensors). Where
-    `prepack_available(device, dtype)`, the matrices are FrozenMatrix (use `lin`)."""
-    if dtype == torch.float32:
-        return [_layer_tensors(layer) for layer in stack.layers]
+    `prepack_available(device, dtype)`, the matrices are FrozenMatrix (use `lin`); in float32
+    forward-only ones around the parameters themselves (no copy of the plain weight)."""
     device = device or stack.norm.weight.device
     packed = prepack_available(device, dtype)
+    if dtype == torch.float32 and not packed:
+        return [_layer_tensors(layer) for layer in stack.layers]
     cache = stack.__dict__.setdefault("_cast_cache", {})
     key = (dtype, packed, tuple((p.data_ptr(), p._version) for p in stack.parameters()))
     if cache.get("key") != key:
@@ -118,7 +143,7 @@ def cast_weights(stack, dtype: torch.dtype, device: torch.device | None = None) 
             t = {k: (v if k.endswith("norm") or v is None else v.detach().to(dtype).contiguous())
                  for k, v in t.items()}
             if packed:
-                t.update({k: FrozenMatrix(t[k]) for k in _MATRICES})
+                t.update({k: FrozenMatrix(t[k], grad=dtype != torch.float32) for k in _MATRICES})
             layers.append(t)
         cache.clear()
         cache.update(key=key, layers=layers)

@@ -269,6 +269,71 @@ def test_torch_prepacked_bf16_block_equals_plain(monkeypatch):
     assert torch.equal(m.w, stack.layers[0].mlp.up_proj.weight.detach().bfloat16())
 
 
+def test_torch_frozen_matrix_float32_few_rows_without_grad():
+    """A float32 FrozenMatrix (forward only) takes oneDNN's packed product only without
+    gradient and at <= FP32_PACKED_MAX_ROWS rows, packing on first use: the same values as
+    F.linear to float32 rounding; above the limit or with gradient it is F.linear itself."""
+    import torch
+    import torch.nn.functional as F
+
+    from pmtorch import packing
+    from pmtorch.packing import FP32_PACKED_MAX_ROWS, FrozenMatrix, lin
+
+    if not packing.prepack_available(torch.device("cpu"), torch.float32):
+        pytest.skip("this torch build has no oneDNN linear ops (or PM_PREPACK=0)")
+    g = torch.Generator().manual_seed(4)
+    w, b = torch.randn(96, 64, generator=g), torch.randn(96, generator=g)
+    m = FrozenMatrix(w, grad=False)
+    assert m.bwd is None and m._fwd is None
+    big = torch.randn(FP32_PACKED_MAX_ROWS + 1, 64, generator=g, requires_grad=True)
+    y = lin(big, m, b)                                     # training: F.linear, nothing packed
+    assert torch.equal(y, F.linear(big, w, b)) and m._fwd is None
+    (gx,) = torch.autograd.grad(y.sum(), big)
+    assert torch.equal(gx, torch.ones(len(big), 96) @ w)
+    with torch.no_grad():
+        assert torch.equal(lin(big, m, b), F.linear(big, w, b)) and m._fwd is None
+        few = torch.randn(2, FP32_PACKED_MAX_ROWS // 2, 64, generator=g)   # 128 rows, 3-D
+        y = lin(few, m, b)
+        assert m._fwd is not None                            # packed on first use
+        ref = F.linear(few.double(), w.double(), b.double())
+        assert y.shape == (2, FP32_PACKED_MAX_ROWS // 2, 96) and y.dtype == torch.float32
+        assert (y.double() - ref).abs().max().item() < 1e-4 * ref.abs().max().item()
+
+
+def test_torch_prepacked_fp32_inference_equals_plain(monkeypatch):
+    """fast_llm in float32 at batch 1 without gradient, pre-packed (the CPU default) against
+    PM_PREPACK=0: the same outputs to float32 rounding; with gradient (training) bit for bit."""
+    import torch
+
+    from pmtorch.packing import FP32_PACKED_MAX_ROWS, cast_weights, fast_llm, prepack_available
+
+    if not prepack_available(torch.device("cpu"), torch.float32):
+        pytest.skip("this torch build has no oneDNN linear ops (or PM_PREPACK=0)")
+    cfg = _tiny(layers=[0, 1])
+    stack = _torch_stack(cfg)
+    kv = torch.from_numpy(_valid(cfg))
+    gen = torch.Generator().manual_seed(6)
+    wanted = kv & (torch.rand(kv.shape, generator=gen) < 0.4)
+    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen, requires_grad=True)
+    small = int(kv.sum(1).argmin())                       # batch 1: its rows are the tokens
+    assert int(kv[small].sum()) <= FP32_PACKED_MAX_ROWS
+    out = {}
+    for flag in ("0", "1"):
+        monkeypatch.setenv("PM_PREPACK", flag)
+        with torch.no_grad():
+            one = fast_llm(stack, x[small:small + 1], kv[small:small + 1], pack_tokens=True)
+        y = fast_llm(stack, x, kv, pack_tokens=True, query_valid=wanted)
+        (gx,) = torch.autograd.grad(y.sum(), x)
+        out[flag] = one, y.detach(), gx
+        kinds = {type(v).__name__ for v in cast_weights(stack, torch.float32)[0].values()}
+        assert ("FrozenMatrix" in kinds) == (flag == "1"), kinds
+    (o0, y0, g0), (o1, y1, g1) = out["0"], out["1"]
+    assert torch.equal(y0, y1) and torch.equal(g0, g1)       # training never takes the packing
+    assert (o0 - o1).abs().max().item() < 1e-4 * o0.abs().max().item()
+    # the batch-1 call took the packed product (it packs on first use; training never does)
+    assert cast_weights(stack, torch.float32)[0]["up"]._fwd is not None
+
+
 @pytest.mark.parametrize("layers", [[0], [0, 1]])
 def test_torch_packed_query_subset(layers):
     """query_valid: the last layer computes only the wanted rows (every real token stays a
