@@ -180,7 +180,8 @@ def cpu_notes(info: dict, compute_dtype: str | None) -> list[str]:
                      "this CPU's matmul with how near upstream ran to that CPU's, not speeds")
     if compute_dtype == "bfloat16" and info.get("native_bf16") is False:
         notes.append("cpu: no native bfloat16 (neither AVX-512 BF16 nor AMX): torch emulates "
-                     "bfloat16 products, so the bfloat16 goals cannot be judged on this CPU")
+                     "bfloat16 products and XLA converts them, so the bfloat16 goals cannot be "
+                     "judged on this CPU")
     return notes
 
 
