@@ -21,14 +21,17 @@ from __future__ import annotations
 
 import os
 import platform
+import warnings
 from pathlib import Path
 
-__all__ = ["FEATURES", "cpu_info", "native_bf16", "anchor_class", "bf16_note", "describe"]
+__all__ = ["FEATURES", "cpu_info", "native_bf16", "anchor_class", "bf16_note", "warn_bf16",
+           "describe"]
 
 # /proc/cpuinfo flag names of the instruction sets that matter here.
 FEATURES = ("avx2", "fma", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
 
 _cache: dict = {}
+_bf16_warned = False
 
 
 def cpu_info(path: str | Path = "/proc/cpuinfo") -> dict:
@@ -103,3 +106,17 @@ def bf16_note(info: dict | None = None) -> str | None:
             "the frozen block runs slower than in float32, 2-6x at batch 1 on an AVX2-only "
             "CPU (set llm.compute_dtype = 'float32' here; bfloat16 pays on AMX CPUs, GPUs, "
             "TPUs and NPUs)")
+
+
+def warn_bf16(info: dict | None = None, stacklevel: int = 2) -> str | None:
+    """Issues `bf16_note` as a UserWarning (once per process for this machine's CPU; every time
+    for a given `info`) and returns it, or None where there is nothing to say."""
+    global _bf16_warned
+    if info is None:
+        if _bf16_warned:
+            return None
+        _bf16_warned = True
+    note = bf16_note(info)
+    if note:
+        warnings.warn(note, stacklevel=stacklevel + 1)
+    return note

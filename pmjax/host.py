@@ -23,32 +23,23 @@ Accelerator programs are unaffected (their buffers live on the device).
 
 from __future__ import annotations
 
-import warnings
-
 import jax
 
-from pmcore.cpu import bf16_note
+from pmcore.cpu import warn_bf16
 
 __all__ = ["tune_host", "emulated_bf16_warning"]
 
 _status: dict | None = None
-_bf16_warned = False
 
 
 def emulated_bf16_warning(platform: str, info: dict | None = None) -> str | None:
-    """Warns (UserWarning, once per process unless `info` is given) when the frozen block is
-    to compute in bfloat16 on an XLA:CPU whose CPU lacks native bfloat16 (pmcore.cpu.bf16_note):
-    XLA then converts the products, and the block runs slower than in float32 (AVX2-only AMD
-    EPYC: 119 vs 46 ms at batch 1, 505 vs 285 ms at B = 8). Returns the message, or None."""
-    global _bf16_warned
-    if platform != "cpu" or (info is None and _bf16_warned):
+    """pmcore.cpu.warn_bf16 (once per process unless `info` is given) where the frozen block is
+    to compute in bfloat16 on XLA:CPU: without native bfloat16 XLA converts the products, and
+    the block runs slower than in float32 (AVX2-only AMD EPYC: 119 vs 46 ms at batch 1, 505 vs
+    285 ms at B = 8). Returns the message, or None where there is nothing to say."""
+    if platform != "cpu":
         return None
-    if info is None:
-        _bf16_warned = True
-    note = bf16_note(info)
-    if note:
-        warnings.warn(note, stacklevel=2)   # the LLMStack being built
-    return note
+    return warn_bf16(info, stacklevel=2)   # the LLMStack being built
 
 
 def tune_host() -> dict:

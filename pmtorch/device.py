@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import os
-import warnings
 
 import torch
 
-from pmcore.cpu import bf16_note
+from pmcore.cpu import warn_bf16
 
 __all__ = ["DeviceError", "npu_status", "select_device", "distributed_backend", "llm_autocast",
            "device_for_rank", "emulated_bf16_warning"]
@@ -100,23 +99,14 @@ def distributed_backend(device: torch.device | str) -> str:
     return {"npu": "hccl", "cuda": "nccl"}.get(kind, "gloo")
 
 
-_bf16_warned = False
-
-
 def emulated_bf16_warning(device: torch.device | str, info: dict | None = None) -> str | None:
-    """Warns (UserWarning, once per process unless `info` is given) when the frozen block is
-    to compute in bfloat16 on a CPU without native bfloat16 (pmcore.cpu.bf16_note): torch then
-    emulates the products (F.linear ~20 GFLOP/s, torch.mm ~1 GFLOP/s on an AVX2-only AMD EPYC,
-    against ~170 in float32). Returns the message, or None where there is nothing to say."""
-    global _bf16_warned
-    if torch.device(device).type != "cpu" or (info is None and _bf16_warned):
+    """pmcore.cpu.warn_bf16 (once per process unless `info` is given) where the frozen block is
+    to compute in bfloat16 on a CPU: without native bfloat16 torch emulates the products
+    (F.linear ~20 GFLOP/s, torch.mm ~1 GFLOP/s on an AVX2-only AMD EPYC, against ~170 in
+    float32). Returns the message, or None where there is nothing to say."""
+    if torch.device(device).type != "cpu":
         return None
-    if info is None:
-        _bf16_warned = True
-    note = bf16_note(info)
-    if note:
-        warnings.warn(note, stacklevel=3)
-    return note
+    return warn_bf16(info, stacklevel=3)   # the caller of llm_autocast
 
 
 def llm_autocast(device: torch.device | str, dtype: str = "float32"):

@@ -188,6 +188,20 @@ def test_torch_packed_equals_padded():
     assert (y16 - auto)[kv].abs().max().item() < BF16_MAX_ABS          # as autocast does
 
 
+def _block_case(seed: int):
+    """A two-layer tiny torch block on the wide batch: (cfg, stack, kv_valid, wanted queries
+    (~40 % of the real tokens), input x with gradient, the generator for more draws)."""
+    import torch
+
+    cfg = _tiny(layers=[0, 1])
+    stack = _torch_stack(cfg)
+    kv = torch.from_numpy(_valid(cfg))
+    gen = torch.Generator().manual_seed(seed)
+    wanted = kv & (torch.rand(kv.shape, generator=gen) < 0.4)
+    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen, requires_grad=True)
+    return cfg, stack, kv, wanted, x, gen
+
+
 def _prepack_or_skip():
     import torch
 
@@ -234,12 +248,7 @@ def test_torch_prepacked_bf16_block_equals_plain(monkeypatch):
 
     from pmtorch.packing import FrozenMatrix, cast_weights, fast_llm
 
-    cfg = _tiny(layers=[0, 1])
-    stack = _torch_stack(cfg)
-    kv = torch.from_numpy(_valid(cfg))
-    gen = torch.Generator().manual_seed(5)
-    wanted = kv & (torch.rand(kv.shape, generator=gen) < 0.4)
-    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen, requires_grad=True)
+    cfg, stack, kv, wanted, x, gen = _block_case(5)
     r = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen) * wanted[..., None]
 
     def run(dtype):
@@ -309,12 +318,7 @@ def test_torch_prepacked_fp32_inference_equals_plain(monkeypatch):
 
     if not prepack_available(torch.device("cpu"), torch.float32):
         pytest.skip("this torch build has no oneDNN linear ops (or PM_PREPACK=0)")
-    cfg = _tiny(layers=[0, 1])
-    stack = _torch_stack(cfg)
-    kv = torch.from_numpy(_valid(cfg))
-    gen = torch.Generator().manual_seed(6)
-    wanted = kv & (torch.rand(kv.shape, generator=gen) < 0.4)
-    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen, requires_grad=True)
+    cfg, stack, kv, wanted, x, _ = _block_case(6)
     small = int(kv.sum(1).argmin())                       # batch 1: its rows are the tokens
     assert int(kv[small].sum()) <= FP32_PACKED_MAX_ROWS
     out = {}
