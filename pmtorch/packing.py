@@ -94,13 +94,13 @@ class _PackedLinear(torch.autograd.Function):
 
 class FrozenMatrix:
     """A frozen (out, in) weight `w` for `lin`, with its oneDNN pre-packed forms: `fwd` packs
-    w (x -> x w^T), `bwd` packs w^T (the input gradient g -> g w). grad=False (float32): only
-    the forward is packed, on first use (a training run, which never takes it, holds no packed
-    copy), and `bwd` is None."""
+    w (x -> x w^T), on first use; `bwd` packs w^T (the input gradient g -> g w). grad=False
+    (float32): `bwd` is None, and a training run, which never takes the packed forward, holds no
+    packed copy."""
 
     def __init__(self, w: torch.Tensor, grad: bool = True):
         self.w = w
-        self._fwd = torch.ops.mkldnn._reorder_linear_weight(w, None) if grad else None
+        self._fwd = None
         self.bwd = torch.ops.mkldnn._reorder_linear_weight(w.t().contiguous(), None) if grad else None
 
     @property
