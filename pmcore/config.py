@@ -123,6 +123,11 @@ class ModelConfig:
       ln_eps: LayerNorm epsilon.
       bn_momentum: BatchNorm momentum in the torch convention (new = (1-m) old + m batch).
       bn_eps: BatchNorm epsilon.
+      pack_agents: pmtorch runs the agent encoder on the valid agents only, as upstream does
+        (their rows gathered, the features scattered back; padded agents get zeros either way).
+        The same values as encoding every slot (rows are independent), about 35 % less agent
+        encoder work on the anchor batch. pmjax always encodes every (B*N) slot: its shapes
+        are static (docs/PERFORMANCE.md, item 18).
     """
 
     embed_dim: int = 128
@@ -152,6 +157,7 @@ class ModelConfig:
     ln_eps: float = 1e-5
     bn_momentum: float = 0.1
     bn_eps: float = 1e-5
+    pack_agents: bool = True
 
     def __post_init__(self):
         if self.agent_attention not in ("neighborhood", "full"):

@@ -34,6 +34,8 @@ def keep_mask(shape, p: float) -> torch.Tensor:
     n = 1
     for d in shape:
         n *= int(d)
+    if n == 0:
+        return torch.ones(shape, dtype=torch.bool)
     bits = _random_words((n + 3) // 4).view(torch.int16)[:n]
     threshold = round(p * (1 << _KEEP_BITS))
     return (bits.view(shape) & ((1 << _KEEP_BITS) - 1)) >= threshold

@@ -124,7 +124,12 @@ class PanguMotion(nn.Module):
                           x_valid[..., None]], dim=-1)
         hist = hist.reshape(B * N, T, -1).transpose(1, 2)
         a_valid = f["x_key_valid"]
-        actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
+        rows = a_valid.reshape(-1).nonzero().squeeze(1) if cfg.model.pack_agents else None
+        if rows is not None and rows.numel():   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
+            feat = self.hist_embed(hist.index_select(0, rows))
+            actor = feat.new_zeros(B * N, feat.shape[-1]).index_copy(0, rows, feat).view(B, N, -1)
+        else:
+            actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
         tap("hist_embed", actor)
 
         # Lanes (B, M, P, 3) -> (B*M, P, 3) -> (B, M, D); padded lanes are encoded too.

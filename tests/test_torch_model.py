@@ -282,6 +282,52 @@ def test_pack_tokens_same_outputs_and_gradients():
         torch.testing.assert_close(g0[k], g1[k], atol=1e-5, rtol=1e-4, msg=k)
 
 
+def test_pack_agents_encodes_valid_rows_only_same_outputs_and_gradients():
+    """model.pack_agents (the default) runs the agent encoder on the valid agents' rows only,
+    as upstream does; outputs and trainable gradients equal encoding every (B*N) slot."""
+    from pmtorch.loss import clip_loss
+    cfgs = [tiny(*NO_DROP, "model.pack_agents=false"), tiny(*NO_DROP)]
+    assert cfgs[1].model.pack_agents
+    b = fake_batch(cfgs[0], B=3, N=6, M=7, n_valid=[6, 2, 4], m_valid=[7, 3, 5], seed=5)
+    res = []
+    for cfg in cfgs:
+        model = quiet_build(cfg).train()
+        rows = []
+        model.hist_embed.register_forward_hook(lambda m, i, o: rows.append(i[0].shape[0]))
+        loss, _, out = clip_loss(model, b, cfg)
+        loss.backward()
+        res.append((rows, loss, out, {n: p.grad for n, p in model.named_parameters()
+                                      if p.requires_grad}))
+    (r0, l0, o0, g0), (r1, l1, o1, g1) = res
+    assert r0 == [3 * 6] * cfgs[0].data.num_frames            # every slot
+    assert r1 == [6 + 2 + 4] * cfgs[0].data.num_frames        # the valid agents only
+    torch.testing.assert_close(l0, l1, atol=1e-6, rtol=1e-6)
+    for k in ("y_hat", "pi", "y_hat_others"):
+        torch.testing.assert_close(o0[k], o1[k], atol=1e-6, rtol=1e-6)
+    assert g1["hist_embed.embed.weight"].abs().sum() > 0
+    for k in g0:
+        torch.testing.assert_close(g0[k], g1[k], atol=1e-6, rtol=1e-5, msg=k)
+
+
+def test_pack_agents_frame_without_valid_agents():
+    """A frame with no valid agent encodes every slot (nothing to gather) and gives the padded
+    path's values: zero agent features, finite outputs; the training-mode dropout mask of an
+    empty tensor is empty."""
+    from pmtorch.layers import keep_mask
+    assert keep_mask((0, 4, 30), 0.2).shape == (0, 4, 30)
+    cfg = tiny(*NO_DROP)
+    model = quiet_build(cfg).eval()
+    b = fake_batch(cfg, B=2, N=4, M=5, seed=6)
+    f = frame(b, 0)
+    f["x_key_valid"] = np.zeros_like(f["x_key_valid"])
+    with torch.no_grad():
+        out, _ = model(f, None, taps=True)
+        ref, _ = quiet_build(tiny(*NO_DROP, "model.pack_agents=false")).eval()(f, None, taps=True)
+    assert torch.count_nonzero(out["taps"]["hist_embed"]) == 0
+    torch.testing.assert_close(out["y_hat"], ref["y_hat"])
+    assert torch.isfinite(out["y_hat"]).all()
+
+
 @pytest.mark.parametrize("l_in,l_out", [(15, 30), (8, 15), (13, 25), (25, 50), (4, 9)])
 def test_interpolation_matrix_equals_interpolate(l_in, l_out):
     from pmcore.fpn import interpolation_matrix
