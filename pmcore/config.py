@@ -123,11 +123,13 @@ class ModelConfig:
       ln_eps: LayerNorm epsilon.
       bn_momentum: BatchNorm momentum in the torch convention (new = (1-m) old + m batch).
       bn_eps: BatchNorm epsilon.
-      pack_agents: pmtorch runs the agent encoder on the valid agents only, as upstream does
-        (their rows gathered, the features scattered back; padded agents get zeros either way).
-        The same values as encoding every slot (rows are independent), about 35 % less agent
-        encoder work on the anchor batch. pmjax always encodes every (B*N) slot: its shapes
-        are static (docs/PERFORMANCE.md, item 18).
+      pack_encoders: pmtorch encodes only the rows that differ (docs/PERFORMANCE.md, item 18):
+        the agent encoder runs on the valid agents only, as upstream does (padded agents get
+        zero features either way), and the lane encoder on the lanes with any non-zero input
+        plus one all-zero lane that stands, in the BatchNorm statistics and in the output, for
+        every all-zero (padded) lane of the batch. The same values as encoding every slot (to
+        float32 rounding); on the anchor batch about 35 % less agent encoder and 23 % less lane
+        encoder work. pmjax always encodes every slot: its shapes are static.
     """
 
     embed_dim: int = 128
@@ -157,7 +159,7 @@ class ModelConfig:
     ln_eps: float = 1e-5
     bn_momentum: float = 0.1
     bn_eps: float = 1e-5
-    pack_agents: bool = True
+    pack_encoders: bool = True
 
     def __post_init__(self):
         if self.agent_attention not in ("neighborhood", "full"):

@@ -26,8 +26,9 @@ class PointMlp(nn.Module):
         self.norm = BatchNorm(hidden, eps=eps, momentum=momentum)
         self.fc2 = nn.Linear(hidden, c_out)
 
-    def forward(self, x, shared=None):
-        """x (n, P, I) -> (n, P, O). shared (n, I_s): per-lane features that upstream
+    def forward(self, x, shared=None, mult=None):
+        """x (n, P, I) -> (n, P, O). mult (n,): lane i counts mult[i] times in the BatchNorm
+        statistics (see LaneEncoder). shared (n, I_s): per-lane features that upstream
         broadcasts over P and concatenates before x; fc1's weight columns are split so that
         `shared @ W[:, :I_s]^T` is computed once per lane instead of once per point (the same
         sums; a third of the lane encoder's FLOPs)."""
@@ -39,7 +40,9 @@ class PointMlp(nn.Module):
             per_lane = F.linear(shared, w[:, :d_s], self.fc1.bias)   # (n, hidden)
             h = F.linear(x, w[:, d_s:]) + per_lane[:, None]          # (n, P, hidden)
         h = h.reshape(n * p, -1)                                    # (n*P, hidden)
-        h = F.relu(self.norm(h)).reshape(n, p, -1)                  # (n, P, hidden)
+        if mult is not None:
+            mult = mult.repeat_interleave(p)                        # (n*P,) per point
+        h = F.relu(self.norm(h, mult)).reshape(n, p, -1)           # (n, P, hidden)
         return self.fc2(h)
 
 
@@ -52,9 +55,11 @@ class LaneEncoder(nn.Module):
         self.first_conv = PointMlp(cfg.lane_in_chans, 128, 256, m, e)
         self.second_conv = PointMlp(512, 256, cfg.embed_dim, m, e)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = self.first_conv(x)                                      # (n, P, 256)
+    def forward(self, x: torch.Tensor, mult: torch.Tensor | None = None) -> torch.Tensor:
+        """x (n, P, C_in) -> (n, D). mult (n,): lane i stands for mult[i] identical lanes in
+        the BatchNorm statistics (in training; the output rows are per lane either way)."""
+        h = self.first_conv(x, mult=mult)                           # (n, P, 256)
         g = h.max(dim=1).values                                     # (n, 256)
         # upstream: second_conv(cat([broadcast(g), h], -1)); g's part of fc1 once per lane
-        h = self.second_conv(h, shared=g)                           # (n, P, D)
+        h = self.second_conv(h, shared=g, mult=mult)               # (n, P, D)
         return h.max(dim=1).values                                  # (n, D)

@@ -178,26 +178,35 @@ class BatchNorm(nn.BatchNorm1d):
     sync: bool = False
     sync_group = None  # a process group of its own, apart from DDP's gradient all-reduces
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mult: torch.Tensor | None = None) -> torch.Tensor:
+        """x (n, C). mult (n,), training only: row i stands for mult[i] identical rows in the
+        statistics (the lane encoder passes one all-zero lane for every all-zero lane of the
+        batch, `pmtorch.model`); the same mean and variance as the rows repeated."""
         import torch.distributed as dist
 
-        if not (self.sync and self.training and dist.is_available() and dist.is_initialized()):
+        sync = self.sync and self.training and dist.is_available() and dist.is_initialized()
+        if not self.training or (mult is None and not sync):
             return super().forward(x)
-        import warnings
+        if sync:
+            import warnings
 
-        from torch.distributed.nn.functional import all_reduce as _all_reduce
+            from torch.distributed.nn.functional import all_reduce as _all_reduce
 
-        def all_reduce(t, group):  # autograd-aware; its deprecation notice would flood logs
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", FutureWarning)
-                return _all_reduce(t, group=group)
-
-        grp = self.sync_group or dist.group.WORLD
-        n = torch.tensor([float(x.shape[0])], device=x.device, dtype=x.dtype)
-        stats = all_reduce(torch.cat([x.sum(0), n]), group=grp)     # (C + 1,)
+            def reduce(t):  # autograd-aware; its deprecation notice would flood logs
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", FutureWarning)
+                    return _all_reduce(t, group=self.sync_group or dist.group.WORLD)
+        else:
+            def reduce(t):
+                return t
+        w = None if mult is None else mult.to(x.dtype)[:, None]              # (n, 1)
+        weigh = (lambda t: t) if w is None else (lambda t: t * w)
+        n = torch.full((1,), float(x.shape[0]), device=x.device, dtype=x.dtype) \
+            if w is None else w.sum(0)
+        stats = reduce(torch.cat([weigh(x).sum(0), n]))                      # (C + 1,)
         count = stats[-1].detach()
-        mean = stats[:-1] / count                                   # (C,)
-        var = all_reduce(((x - mean) ** 2).sum(0), group=grp) / count  # biased, (C,)
+        mean = stats[:-1] / count                                            # (C,)
+        var = reduce(weigh((x - mean) ** 2).sum(0)) / count                  # biased, (C,)
         with torch.no_grad():
             m = self.momentum
             self.running_mean.mul_(1 - m).add_(m * mean.detach())

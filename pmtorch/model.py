@@ -99,6 +99,22 @@ class PanguMotion(nn.Module):
     def frozen_parameters(self):
         return [p for p in self.parameters() if not p.requires_grad]
 
+    def _lanes(self, lane_in: torch.Tensor) -> torch.Tensor:
+        """The lane encoder on (n, P, C) rows -> (n, D), all-zero rows (padded lanes) encoded
+        once: one zero row with multiplicity z (their count) in the BatchNorm statistics, its
+        output copied to each of them. Every point of an all-zero lane is the same, so these
+        are the statistics and outputs of encoding all n rows."""
+        n, P, C = lane_in.shape
+        rows = lane_in.ne(0).flatten(1).any(1).nonzero().squeeze(1)               # (R,)
+        z = n - rows.numel()
+        if z == 0 or rows.numel() == 0:
+            return self.lane_embed(lane_in)
+        x = torch.cat([lane_in.index_select(0, rows), lane_in.new_zeros(1, P, C)])
+        mult = torch.ones(rows.numel() + 1, device=x.device, dtype=x.dtype)
+        mult[-1] = z
+        y = self.lane_embed(x, mult=mult)                                       # (R + 1, D)
+        return y[-1:].repeat(n, 1).index_copy(0, rows, y[:-1])
+
     def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
                 taps: bool = False, need_memory: bool = True):
         """-> (outputs, new memory). need_memory=False (the last frame of a clip): the new
@@ -124,7 +140,8 @@ class PanguMotion(nn.Module):
                           x_valid[..., None]], dim=-1)
         hist = hist.reshape(B * N, T, -1).transpose(1, 2)
         a_valid = f["x_key_valid"]
-        rows = a_valid.reshape(-1).nonzero().squeeze(1) if cfg.model.pack_agents else None
+        pack = cfg.model.pack_encoders
+        rows = a_valid.reshape(-1).nonzero().squeeze(1) if pack else None
         if rows is not None and rows.numel():   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
             feat = self.hist_embed(hist.index_select(0, rows))
             actor = feat.new_zeros(B * N, feat.shape[-1]).index_copy(0, rows, feat).view(B, N, -1)
@@ -132,11 +149,13 @@ class PanguMotion(nn.Module):
             actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
         tap("hist_embed", actor)
 
-        # Lanes (B, M, P, 3) -> (B*M, P, 3) -> (B, M, D); padded lanes are encoded too.
+        # Lanes (B, M, P, 3) -> (B*M, P, 3) -> (B, M, D); padded lanes are encoded too (they
+        # count toward the BatchNorm statistics, UPSTREAM_SPEC B.3).
         l_valid = f["lane_valid"].to(dt)[..., None]
         lane_in = torch.cat([f["lane_positions"] * l_valid - f["lane_centers"][:, :, None],
-                             l_valid], dim=-1)
-        lane = self.lane_embed(lane_in.reshape(B * M, P, -1)).view(B, M, -1)
+                             l_valid], dim=-1).reshape(B * M, P, -1)
+        lane = self._lanes(lane_in) if pack else self.lane_embed(lane_in)
+        lane = lane.view(B, M, -1)
         tap("lane_embed", lane)
 
         actor = actor + self.actor_type_embed[f["x_type"].long()]

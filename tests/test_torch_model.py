@@ -282,34 +282,77 @@ def test_pack_tokens_same_outputs_and_gradients():
         torch.testing.assert_close(g0[k], g1[k], atol=1e-5, rtol=1e-4, msg=k)
 
 
-def test_pack_agents_encodes_valid_rows_only_same_outputs_and_gradients():
-    """model.pack_agents (the default) runs the agent encoder on the valid agents' rows only,
-    as upstream does; outputs and trainable gradients equal encoding every (B*N) slot."""
+def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats():
+    """model.pack_encoders (the default) runs the agent encoder on the valid agents' rows only,
+    as upstream does, and the lane encoder on the non-zero lanes plus one all-zero lane that
+    stands for the padded ones; loss, outputs, trainable gradients and the BatchNorm running
+    statistics equal encoding every slot."""
     from pmtorch.loss import clip_loss
-    cfgs = [tiny(*NO_DROP, "model.pack_agents=false"), tiny(*NO_DROP)]
-    assert cfgs[1].model.pack_agents
+    cfgs = [tiny(*NO_DROP, "model.pack_encoders=false"), tiny(*NO_DROP)]
+    assert cfgs[1].model.pack_encoders
     b = fake_batch(cfgs[0], B=3, N=6, M=7, n_valid=[6, 2, 4], m_valid=[7, 3, 5], seed=5)
+    G = cfgs[0].data.num_frames
     res = []
     for cfg in cfgs:
         model = quiet_build(cfg).train()
-        rows = []
-        model.hist_embed.register_forward_hook(lambda m, i, o: rows.append(i[0].shape[0]))
+        rows = {"agents": [], "lanes": []}
+        model.hist_embed.register_forward_hook(lambda m, i, o: rows["agents"].append(i[0].shape[0]))
+        model.lane_embed.register_forward_hook(lambda m, i, o: rows["lanes"].append(i[0].shape[0]))
         loss, _, out = clip_loss(model, b, cfg)
         loss.backward()
+        bn = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
         res.append((rows, loss, out, {n: p.grad for n, p in model.named_parameters()
-                                      if p.requires_grad}))
-    (r0, l0, o0, g0), (r1, l1, o1, g1) = res
-    assert r0 == [3 * 6] * cfgs[0].data.num_frames            # every slot
-    assert r1 == [6 + 2 + 4] * cfgs[0].data.num_frames        # the valid agents only
+                                      if p.requires_grad}, bn))
+    (r0, l0, o0, g0, bn0), (r1, l1, o1, g1, bn1) = res
+    assert r0 == {"agents": [3 * 6] * G, "lanes": [3 * 7] * G}           # every slot
+    assert r1 == {"agents": [6 + 2 + 4] * G, "lanes": [7 + 3 + 5 + 1] * G}
     torch.testing.assert_close(l0, l1, atol=1e-6, rtol=1e-6)
     for k in ("y_hat", "pi", "y_hat_others"):
-        torch.testing.assert_close(o0[k], o1[k], atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(o0[k], o1[k], atol=1e-5, rtol=1e-5)
     assert g1["hist_embed.embed.weight"].abs().sum() > 0
+    assert g1["lane_embed.first_conv.fc1.weight"].abs().sum() > 0
     for k in g0:
-        torch.testing.assert_close(g0[k], g1[k], atol=1e-6, rtol=1e-5, msg=k)
+        torch.testing.assert_close(g0[k], g1[k], atol=1e-6, rtol=1e-4, msg=k)
+    assert len(bn0) == 4
+    for k in bn0:
+        torch.testing.assert_close(bn0[k], bn1[k], atol=1e-6, rtol=1e-5, msg=k)
 
 
-def test_pack_agents_frame_without_valid_agents():
+def test_batchnorm_row_multiplicity_equals_repeated_rows():
+    """BatchNorm(x, mult): row i counts mult[i] times. In training the outputs, the input
+    gradient (each copy's cotangent summed onto its row) and the running statistics equal
+    those of the rows repeated; in eval mult changes nothing."""
+    from pmtorch.layers import BatchNorm
+    torch.manual_seed(0)
+    x = torch.randn(6, 5, dtype=torch.float64)
+    mult = torch.tensor([1, 1, 4, 1, 2, 1])
+    src = torch.arange(6).repeat_interleave(mult)                   # each copy's row
+    ct = torch.randn(len(src), 5, dtype=torch.float64)              # cotangent per copy
+
+    def norm():
+        bn = BatchNorm(5, momentum=0.1).double().train()
+        with torch.no_grad():
+            bn.weight.copy_(torch.linspace(0.5, 1.5, 5))
+            bn.bias.copy_(torch.linspace(-0.5, 0.5, 5))
+        return bn
+
+    bn_r, x_r = norm(), x.clone().requires_grad_()
+    y_r = bn_r(x_r[src])                                            # the repeated rows
+    (y_r * ct).sum().backward()
+    bn_m, x_m = norm(), x.clone().requires_grad_()
+    y_m = bn_m(x_m, mult.double())
+    ct_m = torch.zeros_like(x).index_add_(0, src, ct)
+    (y_m * ct_m).sum().backward()
+    torch.testing.assert_close(y_m[src], y_r)
+    torch.testing.assert_close(x_m.grad, x_r.grad)
+    torch.testing.assert_close(bn_m.running_mean, bn_r.running_mean)
+    torch.testing.assert_close(bn_m.running_var, bn_r.running_var)
+    assert not torch.allclose(bn_m.running_var, torch.ones(5, dtype=torch.float64))  # updated
+    bn_m.eval()
+    torch.testing.assert_close(bn_m(x, mult.double()), bn_m(x))
+
+
+def test_pack_encoders_frame_without_valid_agents():
     """A frame with no valid agent encodes every slot (nothing to gather) and gives the padded
     path's values: zero agent features, finite outputs; the training-mode dropout mask of an
     empty tensor is empty."""
@@ -322,7 +365,7 @@ def test_pack_agents_frame_without_valid_agents():
     f["x_key_valid"] = np.zeros_like(f["x_key_valid"])
     with torch.no_grad():
         out, _ = model(f, None, taps=True)
-        ref, _ = quiet_build(tiny(*NO_DROP, "model.pack_agents=false")).eval()(f, None, taps=True)
+        ref, _ = quiet_build(tiny(*NO_DROP, "model.pack_encoders=false")).eval()(f, None, taps=True)
     assert torch.count_nonzero(out["taps"]["hist_embed"]) == 0
     torch.testing.assert_close(out["y_hat"], ref["y_hat"])
     assert torch.isfinite(out["y_hat"]).all()
