@@ -199,21 +199,24 @@ class BatchNorm(nn.BatchNorm1d):
         else:
             def reduce(t):
                 return t
-        w = None if mult is None else mult.to(x.dtype)[:, None]              # (n, 1)
-        weigh = (lambda t: t) if w is None else (lambda t: t * w)
-        n = torch.full((1,), float(x.shape[0]), device=x.device, dtype=x.dtype) \
-            if w is None else w.sum(0)
-        stats = reduce(torch.cat([weigh(x).sum(0), n]))                      # (C + 1,)
+        if mult is None:
+            n = torch.full((1,), float(x.shape[0]), device=x.device, dtype=x.dtype)
+            s = x.sum(0)
+        else:
+            w = mult.to(x.dtype)
+            n, s = w.sum(0, keepdim=True), w @ x                              # GEMV: one pass
+        stats = reduce(torch.cat([s, n]))                                    # (C + 1,)
         count = stats[-1].detach()
         mean = stats[:-1] / count                                            # (C,)
-        var = reduce(weigh((x - mean) ** 2).sum(0)) / count                  # biased, (C,)
+        d = x - mean
+        d2 = (d * d).sum(0) if mult is None else w @ (d * d)
+        var = reduce(d2) / count                                             # biased, (C,)
         with torch.no_grad():
             m = self.momentum
             self.running_mean.mul_(1 - m).add_(m * mean.detach())
             self.running_var.mul_(1 - m).add_(m * var.detach() * count / (count - 1))
             self.num_batches_tracked.add_(1)
-        y = (x - mean) * torch.rsqrt(var + self.eps)
-        return y * self.weight + self.bias
+        return torch.addcmul(self.bias, d, self.weight * torch.rsqrt(var + self.eps))
 
 
 def set_sync_batchnorm(model: nn.Module, sync: bool = True, group=None) -> int:
