@@ -140,7 +140,7 @@ class PanguMotion(nn.Module):
                           x_valid[..., None]], dim=-1)
         hist = hist.reshape(B * N, T, -1).transpose(1, 2)
         a_valid = f["x_key_valid"]
-        pack = cfg.model.pack_encoders
+        pack = cfg.model.pack_encoders and dev.type != "npu"   # Ascend compiles per shape
         rows = a_valid.reshape(-1).nonzero().squeeze(1) if pack else None
         if rows is not None and rows.numel():   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
             feat = self.hist_embed(hist.index_select(0, rows))
