@@ -422,7 +422,8 @@ def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
     under which machine load, and for how long (wall clock since `t_start`)."""
     meta = {
         "config": cfg.name, "llm_kind": cfg.llm.kind, "compute_dtype": cfg.llm.compute_dtype,
-        "pack_tokens": cfg.llm.pack_tokens, "batch": batch, "steps": steps, "source": source,
+        "pack_tokens": cfg.llm.pack_tokens, "pack_encoders": cfg.model.pack_encoders,
+        "batch": batch, "steps": steps, "source": source,
         "shape_GBNM": list(arrays["x_key_valid"].shape) + [arrays["lane_key_valid"].shape[-1]],
         "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0],
         "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),

@@ -46,6 +46,7 @@ def _check_report(r: dict, compiled: bool):
     n, n16 = r["matmul_n"], r["matmul_bf16_n"]
     assert 256 <= n16 <= n and n % n16 == 0 and (n // n16) & (n // n16 - 1) == 0
     assert r["cpu"] == cpu_info()           # the CPU the figures were taken on
+    assert r["pack_encoders"] is load_config(r["config"]).model.pack_encoders   # what ran
 
 
 # ------------------------------------------------------------------ helpers (framework-free)

@@ -286,7 +286,8 @@ def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats():
     """model.pack_encoders (the default) runs the agent encoder on the valid agents' rows only,
     as upstream does, and the lane encoder on the non-zero lanes plus one all-zero lane that
     stands for the padded ones; loss, outputs, trainable gradients and the BatchNorm running
-    statistics equal encoding every slot."""
+    statistics equal encoding every slot. Float64, so that summation order (threads) cannot
+    hide a wrong count behind float32 rounding (about 1e-5 of the lane inputs' scale)."""
     from pmtorch.loss import clip_loss
     cfgs = [tiny(*NO_DROP, "model.pack_encoders=false"), tiny(*NO_DROP)]
     assert cfgs[1].model.pack_encoders
@@ -294,7 +295,7 @@ def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats():
     G = cfgs[0].data.num_frames
     res = []
     for cfg in cfgs:
-        model = quiet_build(cfg).train()
+        model = quiet_build(cfg).double().train()
         rows = {"agents": [], "lanes": []}
         model.hist_embed.register_forward_hook(lambda m, i, o: rows["agents"].append(i[0].shape[0]))
         model.lane_embed.register_forward_hook(lambda m, i, o: rows["lanes"].append(i[0].shape[0]))
@@ -306,16 +307,17 @@ def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats():
     (r0, l0, o0, g0, bn0), (r1, l1, o1, g1, bn1) = res
     assert r0 == {"agents": [3 * 6] * G, "lanes": [3 * 7] * G}           # every slot
     assert r1 == {"agents": [6 + 2 + 4] * G, "lanes": [7 + 3 + 5 + 1] * G}
-    torch.testing.assert_close(l0, l1, atol=1e-6, rtol=1e-6)
+    assert l0.dtype == torch.float64
+    torch.testing.assert_close(l0, l1, atol=1e-12, rtol=1e-12)
     for k in ("y_hat", "pi", "y_hat_others"):
-        torch.testing.assert_close(o0[k], o1[k], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(o0[k], o1[k], atol=1e-10, rtol=1e-10)
     assert g1["hist_embed.embed.weight"].abs().sum() > 0
     assert g1["lane_embed.first_conv.fc1.weight"].abs().sum() > 0
     for k in g0:
-        torch.testing.assert_close(g0[k], g1[k], atol=1e-6, rtol=1e-4, msg=k)
+        torch.testing.assert_close(g0[k], g1[k], atol=1e-10, rtol=1e-8, msg=k)
     assert len(bn0) == 4
     for k in bn0:
-        torch.testing.assert_close(bn0[k], bn1[k], atol=1e-6, rtol=1e-5, msg=k)
+        torch.testing.assert_close(bn0[k], bn1[k], atol=1e-10, rtol=1e-10, msg=k)
 
 
 def test_batchnorm_row_multiplicity_equals_repeated_rows():
