@@ -23,6 +23,7 @@ from .init import init_weights
 from .lane_encoder import LaneEncoder
 from .layers import Block, Mlp
 from .llm import LLMStack
+from .packing import pack_plan, unpack
 from .stream import InteractionModule
 
 __all__ = ["PanguMotion", "build_model", "to_tensors", "rotation"]
@@ -141,10 +142,9 @@ class PanguMotion(nn.Module):
         hist = hist.reshape(B * N, T, -1).transpose(1, 2)
         a_valid = f["x_key_valid"]
         pack = cfg.model.pack_encoders and dev.type != "npu"   # Ascend compiles per shape
-        rows = a_valid.reshape(-1).nonzero().squeeze(1) if pack else None
+        rows = pack_plan(a_valid)[0] if pack else None
         if rows is not None and rows.numel():   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
-            feat = self.hist_embed(hist.index_select(0, rows))
-            actor = feat.new_zeros(B * N, feat.shape[-1]).index_copy(0, rows, feat).view(B, N, -1)
+            actor = unpack(self.hist_embed(hist.index_select(0, rows)), rows, B, N)
         else:
             actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
         tap("hist_embed", actor)
