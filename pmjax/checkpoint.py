@@ -19,6 +19,7 @@ from flax import nnx
 
 from pmcore.config import config_to_dict
 from pmjax.layers import Frozen
+from pmjax.train import replicate
 
 __all__ = ["CheckpointError", "Checkpointer"]
 
@@ -96,9 +97,10 @@ class Checkpointer:
         got = mngr.restore(step, args=ocp.args.Composite(
             state=ocp.args.StandardRestore(target)))["state"]
         nnx.replace_by_pure_dict(rest, got)
-        # re-split through the graph: the same state layout as a fresh Trainer, so the
-        # compiled train step is reused
-        _, trainer.state = nnx.split(nnx.merge(trainer.graphdef, nnx.merge_state(frozen, rest)))
+        # re-split through the graph and placed as a fresh Trainer's state (train.replicate):
+        # the same layout and placement, so the compiled train and eval steps are reused
+        _, state = nnx.split(nnx.merge(trainer.graphdef, nnx.merge_state(frozen, rest)))
+        trainer.state = replicate(state, trainer.mesh)
         return meta
 
     def close(self) -> None:

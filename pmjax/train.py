@@ -71,8 +71,14 @@ def shard_batch(batch: dict, mesh: Mesh | None) -> dict:
 
 
 def replicate(tree, mesh: Mesh | None):
+    """The arrays of `tree` committed to the mesh (replicated), or without a mesh to the device
+    each one is on. Committed either way, so that a fresh state, a step's output and a state
+    restored from a checkpoint (orbax commits what it reads) present the jitted steps with the
+    same argument placement: an uncommitted fresh state and a committed restored one would
+    compile the train step twice."""
     if mesh is None:
-        return tree
+        return jax.tree.map(lambda x: jax.device_put(x, x.sharding)
+                            if isinstance(x, jax.Array) else x, tree)
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
