@@ -4,6 +4,13 @@ XLA compile time dominates every JAX test on a 2-core CPU: unless XLA_FLAGS is a
 suite compiles with XLA:CPU's fast-compile options (no fusion emitters, optimisation level 0, no
 expensive LLVM passes; about half the compile time, results within the tests' tolerances). The
 same flags `parity check` uses by default (parity.check.FAST_COMPILE_FLAGS).
+
+The suite runs in parallel (pytest-xdist, pyproject's addopts `-n auto --dist loadscope`): one
+worker per usable CPU (at most MAX_WORKERS, and one per WORKER_MEMORY_GB of memory), each test
+module on one worker (module fixtures and jit caches are shared within a module), the longest
+modules handed out first (SLOW_MODULES). A serial run keeps one core busy and the other mostly
+idle (XLA compiles on one thread), so two workers on two cores take about a third off the
+suite's time. `-n 0` runs it serially in this process.
 """
 
 import os
@@ -17,10 +24,52 @@ os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 HEAVY = os.environ.get("PM_FULL") == "1" or os.environ.get("PM_PARITY_FULL") == "1"
 
 
+# Modules of more than ~20 s on 2 CPUs (`--durations=0`, summed per module), longest first:
+# scheduled before the rest, so that no long module starts last on a parallel run.
+SLOW_MODULES = ("test_parity_check.py", "test_jax_sharded.py", "test_jax_train.py",
+                "test_bench.py", "test_jax_model.py", "test_torch_train.py",
+                "test_parity_presets.py", "test_bf16_metrics.py", "test_torch_cli.py",
+                "test_parity_upstream.py")
+MAX_WORKERS = 4
+WORKER_MEMORY_GB = 5   # a worker's peak RSS is ~4 GB (full-size models, DDP children)
+
+
+def _usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _memory_gb() -> float | None:
+    try:
+        with open("/proc/meminfo") as f:
+            kb = next(int(line.split()[1]) for line in f if line.startswith("MemTotal:"))
+        return kb / 2**20
+    except (OSError, StopIteration, ValueError):
+        return None
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: a worker per usable CPU, at most MAX_WORKERS and one per WORKER_MEMORY_GB."""
+    n = min(_usable_cpus(), MAX_WORKERS)
+    mem = _memory_gb()
+    if mem is not None:
+        n = min(n, int(mem // WORKER_MEMORY_GB))
+    return max(1, n)
+
+
+def _module_rank(item) -> int:
+    name = item.path.name if hasattr(item, "path") else ""
+    return SLOW_MODULES.index(name) if name in SLOW_MODULES else len(SLOW_MODULES)
+
+
 def pytest_collection_modifyitems(config, items):
-    """Tests marked `heavy` (extra XLA compiles that re-prove what a cheaper test in the suite
-    already shows) run only with PM_FULL=1 (or PM_PARITY_FULL=1): the suite stays within the
-    CI time on 2 cores."""
+    """The SLOW_MODULES first (each module's own order kept; with `--no-loadscope-reorder`
+    xdist hands out modules in this order). Tests marked `heavy` (extra XLA compiles that
+    re-prove what a cheaper test in the suite already shows) run only with PM_FULL=1 (or
+    PM_PARITY_FULL=1): the suite stays within the CI time on 2 cores."""
+    items[:] = sorted(items, key=_module_rank)   # stable: the order within a module is kept
     if HEAVY:
         return
     skip = pytest.mark.skip(reason="heavy (extra XLA compiles, minutes on 2 CPUs): set PM_FULL=1")
