@@ -42,12 +42,20 @@ def _usable_cpus() -> int:
 
 
 def _memory_gb() -> float | None:
+    """The machine's memory in GB, or the cgroup's limit (a container) when lower."""
+    sizes = []
     try:
         with open("/proc/meminfo") as f:
-            kb = next(int(line.split()[1]) for line in f if line.startswith("MemTotal:"))
-        return kb / 2**20
+            sizes.append(next(int(line.split()[1]) for line in f
+                              if line.startswith("MemTotal:")) * 1024)
     except (OSError, StopIteration, ValueError):
-        return None
+        pass
+    try:
+        with open("/sys/fs/cgroup/memory.max") as f:
+            sizes.append(int(f.read().strip()))           # "max" (no limit) -> ValueError
+    except (OSError, ValueError):
+        pass
+    return min(sizes) / 2**30 if sizes else None
 
 
 def pytest_xdist_auto_num_workers(config):
