@@ -6,6 +6,8 @@ D = model.embed_dim, S = N + M tokens, H = llm.hidden_size.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -224,19 +226,28 @@ def build_model(cfg: Config, llm_tensors: dict | None = None, seed: int = 0) -> 
     return model
 
 
+@functools.lru_cache(maxsize=16)
+def _forecast_steps(graphdef):
+    """(first, next) jitted for a model graph: cached, so that every Forecaster of the same graph
+    (one per stream, or one per checkpoint of a run) reuses one compilation per frame shape."""
+    first = jax.jit(lambda s, f: nnx.merge(graphdef, s)(f, None))
+    nxt = jax.jit(lambda s, f, m: nnx.merge(graphdef, s)(f, m))
+    return first, nxt
+
+
 class Forecaster:
     """Online use: `step(frame) -> outputs`, keeping the stream memory between calls.
 
     frame: one sub-scene's arrays (pmcore.contract.frame of a batch, B may be 1). The first
     call (and the first after `reset()`) runs without memory. Eval mode, jitted (one compile
-    per frame shape, plus one for the memory-less first frame).
+    per frame shape, plus one for the memory-less first frame), shared by every Forecaster of
+    the same model graph (the weights are an argument).
     """
 
     def __init__(self, model: PanguMotion):
         self.graphdef, self.state = nnx.split(model)
         self.memory = None
-        self._first = jax.jit(lambda s, f: nnx.merge(self.graphdef, s)(f, None))
-        self._next = jax.jit(lambda s, f, m: nnx.merge(self.graphdef, s)(f, m))
+        self._first, self._next = _forecast_steps(self.graphdef)
 
     def reset(self) -> None:
         self.memory = None
