@@ -6,7 +6,9 @@ import numpy as np
 
 from pmcore.config import Config
 
-__all__ = ["random_batch"]
+_COMPILES: list[float] | None = None
+
+__all__ = ["random_batch", "backend_compiles"]
 
 
 def random_batch(cfg: Config, B: int = 2, N: int = 8, M: int = 16, seed: int = 0,
@@ -55,3 +57,17 @@ def random_batch(cfg: Config, B: int = 2, N: int = 8, M: int = 16, seed: int = 0
         "theta": rng.uniform(-np.pi, np.pi, (G, B)).astype(f32),
         "timestamp": ts, "target": target, "target_valid": target_valid,
     }
+
+
+def backend_compiles() -> int:
+    """XLA backend compiles in this process since the first call (a `jax.monitoring` listener,
+    registered once): take it before and after a call to check that nothing was compiled."""
+    global _COMPILES
+    if _COMPILES is None:
+        import jax
+
+        _COMPILES = []
+        jax.monitoring.register_event_duration_secs_listener(
+            lambda name, secs, **kw: _COMPILES.append(secs)
+            if name == "/jax/core/compile/backend_compile_duration" else None)
+    return len(_COMPILES)

@@ -34,13 +34,6 @@ MAX_WORKERS = 4
 WORKER_MEMORY_GB = 5   # a worker's peak RSS is ~4 GB (full-size models, DDP children)
 
 
-def _usable_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 def _memory_gb() -> float | None:
     """The machine's memory in GB, or the cgroup's limit (a container) when lower."""
     sizes = []
@@ -60,7 +53,10 @@ def _memory_gb() -> float | None:
 
 def pytest_xdist_auto_num_workers(config):
     """`-n auto`: a worker per usable CPU, at most MAX_WORKERS and one per WORKER_MEMORY_GB."""
-    n = min(_usable_cpus(), MAX_WORKERS)
+    from pmcore.cpu import cpu_info   # framework-free
+
+    info = cpu_info()
+    n = min(info["usable_cpus"] or info["logical_cpus"] or 1, MAX_WORKERS)
     mem = _memory_gb()
     if mem is not None:
         n = min(n, int(mem // WORKER_MEMORY_GB))

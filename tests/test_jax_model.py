@@ -20,7 +20,7 @@ from pmjax.info import param_counts
 from pmjax.layers import Attention, BatchNorm, Frozen
 from pmjax.llm import LLMStack, load_llm_tensors
 from pmjax.model import PanguMotion, build_model
-from pmjax.testing import random_batch
+from pmjax.testing import backend_compiles, random_batch
 
 UPSTREAM = Path(__file__).resolve().parents[2] / "shared" / "data" / "upstream"
 
@@ -271,13 +271,9 @@ def test_forecaster_keeps_memory_like_the_clip_loop():
     again = fc.step(frame(batch, 1))  # without memory: a different answer
     assert np.abs(np.asarray(again["y_hat"]) - np.asarray(got[1]["y_hat"])).max() > 1e-6
     # a second stream (another Forecaster of the same graph, other weights) compiles nothing
-    compiles = []
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda name, secs, **kw: compiles.append(name)
-        if name == "/jax/core/compile/backend_compile_duration" else None)
     other = Forecaster(build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 1), seed=1))
     frames = [frame(batch, g) for g in range(2)]
-    n0 = len(compiles)
+    n0 = backend_compiles()
     out = [other.step(f) for f in frames]
-    assert len(compiles) == n0, "a second Forecaster recompiled its steps"
+    assert backend_compiles() == n0, "a second Forecaster recompiled its steps"
     assert np.abs(np.asarray(out[1]["y_hat"]) - np.asarray(got[1]["y_hat"])).max() > 1e-6

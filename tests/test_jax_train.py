@@ -11,6 +11,7 @@ from pmcore.llm_weights import random_llm_weights
 from pmjax.layers import Frozen
 from pmjax.model import PanguMotion, build_model
 from pmjax.optim import decay_group_sizes, decay_mask
+from pmjax.testing import backend_compiles
 from pmjax.train import Trainer
 
 # Compile time on 2 shared CPU cores rules these tests: one sub-scene per clip (the `_I`
@@ -19,13 +20,6 @@ from pmjax.train import Trainer
 OVERRIDES = ["data.split_points=[50]", "data.history_steps=30", "model.dropout=0",
              "model.attn_dropout=0", "model.drop_path=0", "model.agent_drop_path=0",
              "data.agent_bucket=32", "data.lane_bucket=80"]
-
-
-# XLA compiles in this process (jax.monitoring): a restored state must not recompile the step.
-_BACKEND_COMPILES = []
-jax.monitoring.register_event_duration_secs_listener(
-    lambda name, secs, **kw: _BACKEND_COMPILES.append(secs)
-    if name == "/jax/core/compile/backend_compile_duration" else None)
 
 
 @pytest.fixture(scope="module")
@@ -117,11 +111,11 @@ def test_resume_equals_straight_run(synthetic_batches, tmp_path):
     meta = ck.restore(resumed)
     assert meta["step"] == 2 and meta["llm_identity"] == "tensors"
     assert resumed.step_count == 2
-    compiles = len(_BACKEND_COMPILES)
+    compiles = backend_compiles()
     for _ in range(2):
         resumed.step(batch, rng)
     # the restored state is placed as a fresh one (committed), so the compiled step is reused
-    assert len(_BACKEND_COMPILES) == compiles, "the restored state recompiled the train step"
+    assert backend_compiles() == compiles, "the restored state recompiled the train step"
     for a, b in zip(jax.tree.leaves(straight.state), jax.tree.leaves(resumed.state)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
     other = fresh()  # a model whose frozen block has another identity is refused
