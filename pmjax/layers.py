@@ -15,13 +15,20 @@ import numpy as np
 from flax import nnx
 
 __all__ = [
-    "Frozen", "split_key", "keep_mask", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear", "Conv1d", "conv1d", "layer_norm",
+    "Frozen", "FrozenCopy", "split_key", "keep_mask", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear", "Conv1d", "conv1d", "layer_norm",
     "LayerNorm", "BatchNorm", "Mlp", "Attention", "Block",
 ]
 
 
 class Frozen(nnx.Variable):
     """An array that is part of the model but never trained (the LLM block)."""
+
+
+class FrozenCopy(Frozen):
+    """A Frozen array derived from another one of the model (pmjax.packing.store_transposed:
+    a frozen kernel stored transposed as well, for faster products). Not a weight of its own:
+    never saved (checkpoints leave out every Frozen), converted (parity.naming skips it) or
+    counted (pmjax.info); `store_transposed` recomputes it after the kernels change."""
 
 
 def split_key(key, n: int) -> list:

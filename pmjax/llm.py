@@ -136,7 +136,9 @@ def _leaf(layer: DecoderLayer, key: str):
 def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMConfig,
                      where: str = "llm_tensors") -> None:
     """Assigns the weights-file tensors (pmcore.llm_weights layout) to the Frozen arrays,
-    transposing Linear weights (out, in) -> kernel (in, out). Every key checked exactly once."""
+    transposing Linear weights (out, in) -> kernel (in, out). Every key checked exactly once.
+    With llm.pack_tokens the kernels are also kept as (out, in) copies for the packed forward
+    (pmjax.packing.store_transposed)."""
     want = expected_llm_shapes(cfg)
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
     if missing or extra:
@@ -152,3 +154,7 @@ def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMCo
         if tuple(var[...].shape) != value.shape:
             raise LLMWeightsError(f"{where}: {key} maps to shape {var[...].shape}, got {value.shape}")
         var[...] = value
+    if stack.pack_tokens:
+        from pmjax.packing import store_transposed
+
+        store_transposed(stack)

@@ -18,6 +18,12 @@ on the real tokens (padded positions of the result are zero when packing):
   550 MB lower).
 - GQA: q is viewed as (B, S, Hkv, r, Dh) and scored against k (B, S, Hkv, Dh) by einsum;
   K/V are never repeated.
+- the frozen kernels (in, out) are also kept transposed, (out, in), as `kernel_t`
+  (`store_transposed`, which `load_llm_tensors` runs for llm.pack_tokens): forward products
+  x (T, in) . kernel_t (out, in) contract the minor axis of both operands, the input gradients
+  dy . kernel the same, and XLA:CPU's dots run 1.5-1.7x faster that way at the 27-32 rows of a
+  batch-1 clip's last frame, 1.15-1.2x at its ~90, 3-6 % at a training batch's ~670 rows than
+  x . kernel (docs/PERFORMANCE.md, item 21). One more copy of the block in memory.
 - compute_dtype "bfloat16": matmul inputs in bfloat16 with float32 accumulation, the residual
   stream, norms and softmax in float32. `store_frozen(stack, jnp.bfloat16)` keeps the frozen
   matrices in bfloat16 so that no step casts them again.
@@ -34,9 +40,10 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from pmjax.layers import Frozen
+from pmjax.layers import Frozen, FrozenCopy
 
-__all__ = ["PACK_BUCKETS", "PACK_MULTIPLE", "pack_sizes", "fast_llm", "store_frozen"]
+__all__ = ["PACK_BUCKETS", "PACK_MULTIPLE", "pack_sizes", "fast_llm", "store_frozen",
+           "store_transposed", "refresh_transposed"]
 
 PACK_BUCKETS = 4      # packed sizes per grid: k / PACK_BUCKETS of B * S, k = 1 .. PACK_BUCKETS
                       # (each size is one more compiled copy of the block; 4 keeps compile short)
@@ -61,20 +68,60 @@ def store_frozen(stack: nnx.Module, dtype) -> int:
     return n
 
 
-def _tensors(layer) -> dict:
+def _linears(layer) -> dict:
     a, m = layer.self_attn, layer.mlp
-    get = lambda lin: (lin.kernel[...], None if lin.bias is None else lin.bias[...])
+    return {"q": a.q_proj, "k": a.k_proj, "v": a.v_proj, "o": a.out_proj,
+            "gate": m.gate_proj, "up": m.up_proj, "down": m.down_proj}
+
+
+def store_transposed(stack: nnx.Module) -> int:
+    """Keeps each frozen layer kernel (in, out) of the stack also as `kernel_t` (out, in), a
+    FrozenCopy that `fast_llm`'s forward products use (the same sums, faster on XLA:CPU).
+    (Re)computes every copy from its kernel; returns how many. Run it again whenever the
+    kernels are assigned (`refresh_transposed` does that for the copies a model already has)."""
+    n = 0
+    for layer in stack.layers:
+        for lin in _linears(layer).values():
+            lin.kernel_t = FrozenCopy(jnp.array(lin.kernel[...].T))
+            n += 1
+    return n
+
+
+def refresh_transposed(module: nnx.Module) -> int:
+    """Recomputes every existing `kernel_t` under `module` from its kernel (after the kernels
+    were assigned, e.g. by parity.naming.torch_to_jax); returns how many."""
+    n = 0
+    for _, sub in nnx.iter_modules(module):
+        if isinstance(getattr(sub, "kernel_t", None), FrozenCopy):
+            sub.kernel_t = FrozenCopy(jnp.array(sub.kernel[...].T))
+            n += 1
+    return n
+
+
+def _tensors(layer) -> dict:
+    """The layer's frozen arrays by short name: "q" (in, out), "qb" its bias, "q_t" (out, in)
+    where `store_transposed` kept one, ... and the two norm scales."""
     w = {"in_norm": layer.input_layernorm.scale[...],
-         "post_norm": layer.post_attention_layernorm.scale[...],
-         "gate": m.gate_proj.kernel[...], "up": m.up_proj.kernel[...], "down": m.down_proj.kernel[...]}
-    for k, lin in (("q", a.q_proj), ("k", a.k_proj), ("v", a.v_proj), ("o", a.out_proj)):
-        w[k], w[k + "b"] = get(lin)
+         "post_norm": layer.post_attention_layernorm.scale[...]}
+    for k, lin in _linears(layer).items():
+        w[k] = lin.kernel[...]
+        w[k + "b"] = None if getattr(lin, "bias", None) is None else lin.bias[...]
+        kt = getattr(lin, "kernel_t", None)
+        if isinstance(kt, FrozenCopy):
+            w[k + "_t"] = kt[...]
     return w
 
 
-def _dot(x, w, b, dtype):
-    y = jnp.einsum("...i,io->...o", x.astype(dtype), w.astype(dtype),
-                   preferred_element_type=jnp.float32)
+def _dot(x, w, name, dtype):
+    """The forward product of x (..., in) with w[name] plus its bias, float32: by the (out, in)
+    copy w[name + "_t"] where there is one (both operands contracted on their minor axis)."""
+    xt, b = x.astype(dtype), w.get(name + "b")
+    if name + "_t" in w:
+        y = jnp.einsum("...i,oi->...o", xt, w[name + "_t"].astype(dtype),
+                       preferred_element_type=jnp.float32)
+    else:
+        y = jnp.einsum("...i,io->...o", xt, w[name].astype(dtype),
+                       preferred_element_type=jnp.float32)
     return y if b is None else y + b.astype(jnp.float32)
 
 
@@ -101,8 +148,8 @@ def _mlp_res(h, w, eps, dtype):
     """The MLP (without the residual) of h, and its gate and up projections (what its input
     gradient, `_mlp_t`, needs)."""
     g = _rms(h, w["post_norm"], eps)
-    gate, up = _dot(g, w["gate"], None, dtype), _dot(g, w["up"], None, dtype)
-    return _dot(jax.nn.silu(gate) * up, w["down"], None, dtype), gate, up
+    gate, up = _dot(g, w, "gate", dtype), _dot(g, w, "up", dtype)
+    return _dot(jax.nn.silu(gate) * up, w, "down", dtype), gate, up
 
 
 def _mlp(h, w, eps, dtype):
@@ -116,11 +163,11 @@ def _layer(h, w, eps, heads, allowed, dtype, n_query=None):
     B, S, _ = h.shape
     hn = _rms(h, w["in_norm"], eps)
     hq = hn if n_query is None else hn[:, :n_query]
-    q = _dot(hq, w["q"], w["qb"], dtype).reshape(B, hq.shape[1], Hkv, Hq // Hkv, Dh)
-    k = _dot(hn, w["k"], w["kb"], dtype).reshape(B, S, Hkv, Dh)
-    v = _dot(hn, w["v"], w["vb"], dtype).reshape(B, S, Hkv, Dh)
+    q = _dot(hq, w, "q", dtype).reshape(B, hq.shape[1], Hkv, Hq // Hkv, Dh)
+    k = _dot(hn, w, "k", dtype).reshape(B, S, Hkv, Dh)
+    v = _dot(hn, w, "v", dtype).reshape(B, S, Hkv, Dh)
     h = (h if n_query is None else h[:, :n_query]) + _dot(
-        _scene_attention(q, k, v, allowed, dtype), w["o"], w["ob"], dtype)
+        _scene_attention(q, k, v, allowed, dtype), w, "o", dtype)
     return h + _mlp(h, w, eps, dtype)
 
 
@@ -191,22 +238,22 @@ def _packed(T, static, x, index, dest, kv_valid, weights, norm):
     last = len(weights) - 1
     for j, w in enumerate(weights):
         hn = _rms(h, w["in_norm"], eps)
-        k = grid(_dot(hn, w["k"], w["kb"], dtype)).reshape(B, S, Hkv, Dh)
-        v = grid(_dot(hn, w["v"], w["vb"], dtype)).reshape(B, S, Hkv, Dh)
+        k = grid(_dot(hn, w, "k", dtype)).reshape(B, S, Hkv, Dh)
+        v = grid(_dot(hn, w, "v", dtype)).reshape(B, S, Hkv, Dh)
         if n_query is not None and j == last:
             n, agents = n_query, slots[:, :n_query]                              # (B, n)
-            q = _dot(_to_grid(hn, agents, T), w["q"], w["qb"], dtype)
+            q = _dot(_to_grid(hn, agents, T), w, "q", dtype)
             q = q.reshape(B, n, Hkv, Hq // Hkv, Dh)
             a = _to_grid(h, agents, T) + _dot(_scene_attention(q, k, v, allowed, dtype),
-                                              w["o"], w["ob"], dtype)
+                                              w, "o", dtype)
             m, gate, up = _mlp_res(a, w, eps, dtype)
             a2 = a + m                                                          # (B, n, H)
             out = _rms(a2, norm, eps) * kv_valid[:, :n, None]
             res.append(dict(h=rows(h), q=q, k=k, v=v, h1=a, gate=gate, up=up, h2=a2))
             return _pad_queries(out, S), res
-        q = grid(_dot(hn, w["q"], w["qb"], dtype)).reshape(B, S, Hkv, Hq // Hkv, Dh)
+        q = grid(_dot(hn, w, "q", dtype)).reshape(B, S, Hkv, Hq // Hkv, Dh)
         o = _to_rows(_scene_attention(q, k, v, allowed, dtype), idx)            # (T, Hq*Dh)
-        h1 = h + _dot(o, w["o"], w["ob"], dtype)
+        h1 = h + _dot(o, w, "o", dtype)
         m, gate, up = _mlp_res(h1, w, eps, dtype)
         res.append(dict(h=rows(h), q=q, k=k, v=v, h1=rows(h1), gate=rows(gate), up=rows(up)))
         h = h1 + m

@@ -444,17 +444,20 @@ def test_jax_packed_input_gradient_in_every_branch():
     """pmjax.packing's own VJP (a second lax.switch over the hand-written `_packed_grad`):
     the packed block's input gradient equals autodiff of the padded reference for every
     packed size, the smallest up to T = B * S (no residual padding), full and with agent
-    queries only (n_query). One compiled program per variant; the branch is a run-time value."""
+    queries only (n_query). One compiled program per variant; the branch is a run-time value.
+    The forward products run on the (out, in) kernel copies that llm.pack_tokens keeps
+    (`store_transposed`; test_jax_packed_equals_padded checks the path without them)."""
     import jax
     import jax.numpy as jnp
     from flax import nnx
 
     from pmjax.llm import LLMStack, load_llm_tensors
-    from pmjax.packing import fast_llm, pack_sizes
+    from pmjax.packing import fast_llm, pack_sizes, store_transposed
 
     cfg = _tiny(layers=[0, 1])
     stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
     load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
+    assert store_transposed(stack) == 14
     B, S, n = 3, 12, 4
     graphdef, state = nnx.split(stack)
     x = jax.random.normal(jax.random.key(0), (B, S, cfg.llm.hidden_size))

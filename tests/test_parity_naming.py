@@ -117,3 +117,55 @@ def test_jax_to_torch_refusals_name_the_leaf():
         naming.jax_to_torch(j, t)
     after = t.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_kernel_copies_follow_converted_weights():
+    """llm.pack_tokens keeps each frozen kernel (in, out) also as an (out, in) FrozenCopy for the
+    packed forward (pmjax.packing.store_transposed). The copies are derived: the converters
+    neither expect nor write them, torch_to_jax recomputes them from the kernels it assigned
+    (a stale copy would run the packed forward on the old weights), torch_to_jax_model adds
+    them, and pmjax.info does not count them."""
+    import jax.numpy as jnp
+    import numpy as np
+    from flax import nnx
+
+    from pmjax.info import param_counts
+    from pmjax.layers import FrozenCopy
+    from pmjax.packing import fast_llm
+
+    cfg = load_config("tiny", ["llm.pack_tokens=true"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        t = pmtorch_model.build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 1), seed=1)
+        j = pmjax_model.build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 2), seed=2)
+        plain = pmjax_model.build_model(load_config("tiny"), seed=2)
+
+    def copies(m):
+        return [(p, v) for p, v in nnx.to_flat_state(nnx.state(m)) if isinstance(v, FrozenCopy)]
+
+    def check(m):
+        pairs = copies(m)
+        assert len(pairs) == 7 * len(cfg.llm.layers)          # q k v o gate up down per layer
+        flat = {tuple(p): v for p, v in nnx.to_flat_state(nnx.state(m))}
+        for p, v in pairs:
+            kernel = flat[tuple(p[:-1]) + ("kernel",)].get_value()
+            np.testing.assert_array_equal(np.asarray(v.get_value()), np.asarray(kernel).T)
+
+    check(j)
+    assert not copies(plain)
+    assert param_counts(j)["frozen"] == param_counts(plain)["frozen"]
+    naming.torch_to_jax(t, j)                                 # torch's weights into j
+    check(j)
+    k = t.llm.layers[0].mlp.up_proj.weight.detach().numpy()  # (out, in)
+    np.testing.assert_array_equal(np.asarray(j.llm.layers[0].mlp.up_proj.kernel_t[...]), k)
+    jt, _ = twins.torch_to_jax_model(t)
+    check(jt)
+    back = twins.jax_to_torch_model(j, cfg)                   # the copies are not converted
+    for key, v in t.state_dict().items():
+        assert torch.equal(back.state_dict()[key], v), key
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(2, 6, cfg.llm.hidden_size)), jnp.float32)
+    kv = jnp.asarray(np.arange(6)[None] < np.array([[4], [6]]))
+    real = np.asarray(kv)
+    for m in (j, jt):
+        d = np.asarray(fast_llm(m.llm, x, kv) - m.llm.padded(x, kv))[real]
+        assert np.abs(d).max() < 1e-5
