@@ -353,8 +353,10 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
              n_query: int | None = None):
     """The LLMStack forward on x (B, S, H), kv_valid (B, S) bool -> (B, S, H) float32.
 
-    Equal to `stack(x, kv_valid)` on real tokens in float32 (to rounding). Taps of the layers
-    are only recorded without packing. n_query (the last frame of a clip, whose memory is
+    Equal to `stack(x, kv_valid)` on real tokens in float32 (to rounding). With `taps` (parity
+    check) and packing, every layer's output goes on the grid as pmtorch's packed taps do (zero
+    at padded positions; with n_query, the last layer's at its real queries only), from one
+    static branch of all B * S slots instead of the switch. n_query (the last frame of a clip, whose memory is
     unused): the last layer computes only the first n_query tokens of each scene as queries
     (every real token stays a key); rows n_query.. come out zero (with packing, also the
     padded rows).
@@ -377,5 +379,26 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
     count = jnp.sum(kv_valid)
     branch = jnp.searchsorted(jnp.asarray(sizes), count)                       # first size >= count
     index, dest = _plan(kv_valid)
-    return _switch(sizes, (eps, heads, dtype, n_query), branch, x.astype(jnp.float32), index,
-                   dest, kv_valid, weights, norm)
+    static = (eps, heads, dtype, n_query)
+    if taps is not None:
+        out, res = _packed(B * S, static, x.astype(jnp.float32), index, dest, kv_valid, weights,
+                           norm)
+        taps.update(_packed_taps(res, dest.reshape(B, S), kv_valid, n_query, B * S))
+        return out
+    return _switch(sizes, static, branch, x.astype(jnp.float32), index, dest, kv_valid, weights,
+                   norm)
+
+
+def _packed_taps(res, slots, kv_valid, n_query, T) -> dict:
+    """Each layer's output on the (B, S) grid from `_packed`'s residuals (res[j]["h"] is layer
+    j's input; the last layer's output is the final "h", or "h2" on the (B, n_query) grid)."""
+    B, S = slots.shape
+    last = len(res) - 1 if n_query is None else len(res)
+    out = {}
+    for j in range(last):
+        if n_query is not None and j == last - 1:
+            h2 = res[j]["h2"] * kv_valid[:, :n_query, None]
+            out[f"llm.layers.{j}"] = _pad_queries(h2, S)
+        else:
+            out[f"llm.layers.{j}"] = _to_grid(res[j + 1]["h"][:T], slots, T)
+    return out

@@ -81,6 +81,19 @@ def test_every_preset_passes(preset, direction):
     assert s.ok and s.failed == 0
 
 
+def test_packed_tokens_compare_every_layer_tap():
+    """llm.pack_tokens in both twins: the packed forward's per-layer taps are compared too (pmjax
+    records them on the grid, zero at padding, as pmtorch does; before, they were missing on the
+    pmjax side and the check failed). Forward only, three layers at the CI width; the packed
+    training part passed by hand (`parity check --config tiny --set llm.pack_tokens=true
+    --direction both`, tenth session)."""
+    s, rows = sweep.check_one("pangumotion_layers_23_25", "torch2jax", "ci",
+                              overrides=["llm.pack_tokens=true"], train=False)
+    assert s.ok, check.format_table(rows)
+    names = {r.name for r in rows}
+    assert {f"frame{g}/llm.layers.{i}" for g in range(3) for i in range(3)} <= names
+
+
 @full
 @pytest.mark.parametrize("preset", [p for p in PRESETS if not train_in_ci(p)])
 def test_training_part_of_the_other_trees(preset):
