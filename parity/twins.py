@@ -45,11 +45,6 @@ def torch_to_jax_model(torch_model, state_dict: dict | None = None):
     """(pmjax model, torch-only buffers) holding torch_model's (or `state_dict`'s) values."""
     j = jax_skeleton(torch_model.cfg)
     only = naming.torch_to_jax(torch_model, j, state_dict)
-    llm = torch_model.cfg.llm
-    if llm.enabled and llm.pack_tokens:   # as pmjax.llm.load_llm_tensors keeps them
-        from pmjax.packing import store_transposed
-
-        store_transposed(j.llm)
     j.llm_identity = getattr(torch_model, "llm_sha256", "")
     return j, only
 

@@ -28,7 +28,7 @@ class FrozenCopy(Frozen):
     """A Frozen array derived from another one of the model (pmjax.packing.store_transposed:
     a frozen kernel stored transposed as well, for faster products). Not a weight of its own:
     never saved (checkpoints leave out every Frozen), converted (parity.naming skips it) or
-    counted (pmjax.info); `store_transposed` recomputes it after the kernels change."""
+    counted (pmjax.info); `refresh_transposed` recomputes it after the kernels are assigned."""
 
 
 def split_key(key, n: int) -> list:

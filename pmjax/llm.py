@@ -84,6 +84,10 @@ class LLMStack(nnx.Module):
         self.compute_dtype = cfg.compute_dtype
         self.pack_tokens = cfg.pack_tokens
         _freeze_all(self)
+        if cfg.pack_tokens:   # (out, in) copies of the kernels for the packed forward
+            from pmjax.packing import store_transposed
+
+            store_transposed(self)
         if cfg.compute_dtype == "bfloat16":
             emulated_bf16_warning(jax.default_backend())
 
@@ -137,8 +141,8 @@ def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMCo
                      where: str = "llm_tensors") -> None:
     """Assigns the weights-file tensors (pmcore.llm_weights layout) to the Frozen arrays,
     transposing Linear weights (out, in) -> kernel (in, out). Every key checked exactly once.
-    With llm.pack_tokens the kernels are also kept as (out, in) copies for the packed forward
-    (pmjax.packing.store_transposed)."""
+    With llm.pack_tokens the stack's (out, in) copies of the kernels for the packed forward are
+    recomputed from them (pmjax.packing.refresh_transposed)."""
     want = expected_llm_shapes(cfg)
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
     if missing or extra:
@@ -154,7 +158,6 @@ def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMCo
         if tuple(var[...].shape) != value.shape:
             raise LLMWeightsError(f"{where}: {key} maps to shape {var[...].shape}, got {value.shape}")
         var[...] = value
-    if stack.pack_tokens:
-        from pmjax.packing import store_transposed
+    from pmjax.packing import refresh_transposed
 
-        store_transposed(stack)
+    refresh_transposed(stack)   # the kernel copies of llm.pack_tokens, if the stack has them

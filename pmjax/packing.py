@@ -19,7 +19,8 @@ on the real tokens (padded positions of the result are zero when packing):
 - GQA: q is viewed as (B, S, Hkv, r, Dh) and scored against k (B, S, Hkv, Dh) by einsum;
   K/V are never repeated.
 - the frozen kernels (in, out) are also kept transposed, (out, in), as `kernel_t`
-  (`store_transposed`, which `load_llm_tensors` runs for llm.pack_tokens): forward products
+  (`store_transposed`, which an LLMStack with llm.pack_tokens runs when built; whoever assigns
+  the kernels, `load_llm_tensors` or parity.naming, then runs `refresh_transposed`): forward products
   x (T, in) . kernel_t (out, in) contract the minor axis of both operands, the input gradients
   dy . kernel the same, and XLA:CPU's dots run 1.5-1.7x faster that way at the 27-32 rows of a
   batch-1 clip's last frame, 1.15-1.2x at its ~90, 3-6 % at a training batch's ~670 rows than
@@ -82,9 +83,13 @@ def store_transposed(stack: nnx.Module) -> int:
     n = 0
     for layer in stack.layers:
         for lin in _linears(layer).values():
-            lin.kernel_t = FrozenCopy(jnp.array(lin.kernel[...].T))
+            _copy_transposed(lin)
             n += 1
     return n
+
+
+def _copy_transposed(lin) -> None:
+    lin.kernel_t = FrozenCopy(jnp.array(lin.kernel[...].T))
 
 
 def refresh_transposed(module: nnx.Module) -> int:
@@ -93,7 +98,7 @@ def refresh_transposed(module: nnx.Module) -> int:
     n = 0
     for _, sub in nnx.iter_modules(module):
         if isinstance(getattr(sub, "kernel_t", None), FrozenCopy):
-            sub.kernel_t = FrozenCopy(jnp.array(sub.kernel[...].T))
+            _copy_transposed(sub)
             n += 1
     return n
 
@@ -375,30 +380,28 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
         h = _layers(x.astype(jnp.float32), weights, eps, heads, allowed, dtype, taps, lambda v: v,
                     n_query=n_query)
         return _pad_queries(_rms(h, norm, eps), S)
-    sizes = pack_sizes(B * S)
-    count = jnp.sum(kv_valid)
-    branch = jnp.searchsorted(jnp.asarray(sizes), count)                       # first size >= count
     index, dest = _plan(kv_valid)
     static = (eps, heads, dtype, n_query)
     if taps is not None:
         out, res = _packed(B * S, static, x.astype(jnp.float32), index, dest, kv_valid, weights,
                            norm)
-        taps.update(_packed_taps(res, dest.reshape(B, S), kv_valid, n_query, B * S))
+        taps.update(_packed_taps(res, dest.reshape(B, S), kv_valid, n_query, len(weights)))
         return out
+    sizes = pack_sizes(B * S)
+    branch = jnp.searchsorted(jnp.asarray(sizes), jnp.sum(kv_valid))           # first size >= count
     return _switch(sizes, static, branch, x.astype(jnp.float32), index, dest, kv_valid, weights,
                    norm)
 
 
-def _packed_taps(res, slots, kv_valid, n_query, T) -> dict:
-    """Each layer's output on the (B, S) grid from `_packed`'s residuals (res[j]["h"] is layer
-    j's input; the last layer's output is the final "h", or "h2" on the (B, n_query) grid)."""
+def _packed_taps(res, slots, kv_valid, n_query, layers: int) -> dict:
+    """Each layer's output on the (B, S) grid from the residuals of `_packed` at all B * S slots:
+    res[j]["h"] is layer j's input (res[layers]["h"] the last output), or with n_query the last
+    layer's output is res[-1]["h2"] on the (B, n_query) grid."""
     B, S = slots.shape
-    last = len(res) - 1 if n_query is None else len(res)
     out = {}
-    for j in range(last):
-        if n_query is not None and j == last - 1:
-            h2 = res[j]["h2"] * kv_valid[:, :n_query, None]
-            out[f"llm.layers.{j}"] = _pad_queries(h2, S)
+    for j in range(layers):
+        if n_query is not None and j == layers - 1:
+            out[f"llm.layers.{j}"] = _pad_queries(res[j]["h2"] * kv_valid[:, :n_query, None], S)
         else:
-            out[f"llm.layers.{j}"] = _to_grid(res[j + 1]["h"][:T], slots, T)
+            out[f"llm.layers.{j}"] = _to_grid(res[j + 1]["h"], slots, B * S)
     return out

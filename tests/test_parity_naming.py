@@ -121,10 +121,10 @@ def test_jax_to_torch_refusals_name_the_leaf():
 
 def test_kernel_copies_follow_converted_weights():
     """llm.pack_tokens keeps each frozen kernel (in, out) also as an (out, in) FrozenCopy for the
-    packed forward (pmjax.packing.store_transposed). The copies are derived: the converters
-    neither expect nor write them, torch_to_jax recomputes them from the kernels it assigned
-    (a stale copy would run the packed forward on the old weights), torch_to_jax_model adds
-    them, and pmjax.info does not count them."""
+    packed forward (pmjax.packing.store_transposed, when the LLMStack is built). The copies are
+    derived: the converters neither expect nor write them, torch_to_jax recomputes them from the
+    kernels it assigned (a stale copy would run the packed forward on the old weights), a model
+    converted by torch_to_jax_model has them, and pmjax.info does not count them."""
     import jax.numpy as jnp
     import numpy as np
     from flax import nnx
