@@ -1,6 +1,15 @@
 """Lane encoder (UPSTREAM_SPEC B.3): a PointNet over each lane's points.
 
-Shape letters: n = B*M lanes, P points, D = model.embed_dim.
+Shape letters: n = B*M lanes, P points, R = n*P point rows, D = model.embed_dim.
+
+Inside the encoder the points are channel-major, (C, n, P), unlike the rest of the model
+(docs/PERFORMANCE.md item 22); the module tree and the leaves (kernel (in, out), bias) are the
+same as the point-major twin's, and so are the sums. Each product is `kernel^T @ h` with h
+(in, R); its gradients are `dkernel = h @ dy^T`, which contracts the R point rows on the minor
+axis of both operands, and `dh = kernel @ dy`. Point-major (h (R, in), as in pmtorch), the
+weight gradient contracts the major axis of both, and XLA:CPU first wrote a transposed copy
+of each 12800-row activation (on one thread, fused into the BatchNorm backward) for an Eigen
+dot: the encoder's forward and backward took 20 % longer.
 """
 
 from __future__ import annotations
@@ -15,6 +24,11 @@ from pmjax.layers import BatchNorm, linear
 __all__ = ["LaneEncoder", "PointMlp"]
 
 
+def _mm_t(kernel, h):
+    """kernel (in, out) applied to channel-major h (in, R): kernel^T @ h -> (out, R)."""
+    return jax.lax.dot_general(kernel, h, (((0,), (0,)), ((), ())))
+
+
 class PointMlp(nnx.Module):
     """fc1 -> BatchNorm -> ReLU -> fc2, per point (the upstream k=1 Conv1d stack).
 
@@ -27,19 +41,25 @@ class PointMlp(nnx.Module):
         self.fc2 = linear(hidden, d_out, init="torch", rngs=rngs)
 
     def __call__(self, x, train: bool = False, shared=None):
-        """x (n, P, d_in) -> (n, P, d_out); BatchNorm statistics over all n*P points.
+        """x (d_in, n, P), channel-major -> (d_out, n, P); BatchNorm statistics over all n*P
+        points.
 
-        shared (n, d_s): per-lane features that upstream broadcasts over P and concatenates
-        before x; fc1's kernel rows are split so that `shared @ W[:d_s]` is computed once per
+        shared (d_s, n): per-lane features that upstream broadcasts over P and concatenates
+        before x; fc1's kernel rows are split so that `W[:d_s]^T @ shared` is computed once per
         lane instead of once per point (the same sums: a third of the lane encoder's FLOPs).
         """
+        c, n, p = x.shape
+        w, b = self.fc1.kernel[...], self.fc1.bias[...]
+        rows = x.reshape(c, n * p)                                               # (d_in, R)
         if shared is None:
-            h = self.fc1(x)
+            h = _mm_t(w, rows) + b[:, None]                                      # (hidden, R)
         else:
-            w, d_s = self.fc1.kernel[...], shared.shape[-1]
-            per_lane = shared @ w[:d_s] + self.fc1.bias[...]                    # (n, hidden)
-            h = x @ w[d_s:] + per_lane[:, None]                                 # (n, P, hidden)
-        return self.fc2(jax.nn.relu(self.norm(h, train=train)))
+            d_s = shared.shape[0]
+            per_lane = _mm_t(w[:d_s], shared) + b[:, None]                      # (hidden, n)
+            h = (_mm_t(w[d_s:], rows).reshape(-1, n, p) + per_lane[:, :, None]).reshape(-1, n * p)
+        h = jax.nn.relu(self.norm(h, train=train, axis=0))
+        y = _mm_t(self.fc2.kernel[...], h) + self.fc2.bias[...][:, None]         # (d_out, R)
+        return y.reshape(-1, n, p)
 
 
 class LaneEncoder(nnx.Module):
@@ -50,8 +70,9 @@ class LaneEncoder(nnx.Module):
         self.second_conv = PointMlp(512, 256, cfg.embed_dim, cfg, rngs=rngs)
 
     def __call__(self, x, train: bool = False):
-        h = self.first_conv(x, train=train)                              # (n, P, 256)
-        g = jnp.max(h, axis=1)                                           # (n, 256)
+        x = jnp.transpose(x, (2, 0, 1))                                  # (C_in, n, P)
+        h = self.first_conv(x, train=train)                              # (256, n, P)
+        g = jnp.max(h, axis=2)                                           # (256, n)
         # upstream: second_conv(concat([broadcast(g), h], -1)), g's rows of fc1 once per lane
-        h = self.second_conv(h, train=train, shared=g)                   # (n, P, D)
-        return jnp.max(h, axis=1)                                        # (n, D)
+        h = self.second_conv(h, train=train, shared=g)                   # (D, n, P)
+        return jnp.max(h, axis=2).T                                      # (n, D)

@@ -254,7 +254,7 @@ def LayerNorm(dim: int, eps: float, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
 
 
 class BatchNorm(nnx.Module):
-    """BatchNorm with torch semantics over every axis but the last.
+    """BatchNorm with torch semantics over every axis but the channel axis (the last by default).
 
     Training: normalise with the biased batch variance, update running stats as
     `new = (1 - momentum) * old + momentum * batch`, with the unbiased variance for `var`.
@@ -270,20 +270,23 @@ class BatchNorm(nnx.Module):
         self.momentum = momentum
         self.eps = eps
 
-    def __call__(self, x, train: bool = False):
-        """x (..., C) -> (..., C)."""
+    def __call__(self, x, train: bool = False, axis: int = -1):
+        """x (..., C) -> (..., C); with axis=0, x (C, ...) -> (C, ...)."""
+        axis = axis % x.ndim
+        axes = tuple(a for a in range(x.ndim) if a != axis)
+        shape = tuple(-1 if a == axis else 1 for a in range(x.ndim))     # per-channel broadcast
         if train:
-            axes = tuple(range(x.ndim - 1))
-            n = math.prod(x.shape[:-1])
+            n = math.prod(x.shape[a] for a in axes)
             mean = jnp.mean(x, axis=axes)
-            var = jnp.mean(jnp.square(x - mean), axis=axes)
+            var = jnp.mean(jnp.square(x - mean.reshape(shape)), axis=axes)
             m = self.momentum
             unbiased = var * (n / max(n - 1, 1))
             self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
             self.var[...] = (1 - m) * self.var[...] + m * jax.lax.stop_gradient(unbiased)
         else:
             mean, var = self.mean[...], self.var[...]
-        return (x - mean) * jax.lax.rsqrt(var + self.eps) * self.scale[...] + self.bias[...]
+        c = lambda v: v.reshape(shape)
+        return (x - c(mean)) * c(jax.lax.rsqrt(var + self.eps)) * c(self.scale[...]) + c(self.bias[...])
 
 
 class Mlp(nnx.Module):

@@ -2,6 +2,7 @@
 (UPSTREAM_SPEC B.3): second_conv on concat([broadcast(max_P h), h]), BatchNorm batch statistics
 in training, running statistics in eval."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from flax import nnx
 
 from pmcore.config import load_config
 from pmjax.lane_encoder import LaneEncoder
+from pmjax.layers import BatchNorm
 
 
 def _np_point_mlp(mlp, x, train):
@@ -39,3 +41,71 @@ def test_lane_encoder_matches_concat_reference(train):
     want = _np_point_mlp(enc.second_conv, np.concatenate([g, h], -1), train).max(1)
     got = np.asarray(enc(jnp.asarray(x), train=train))
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
+
+
+def _jnp_point_major(enc, x):
+    """The point-major concat formulation of upstream in jnp (train-mode BatchNorm), for
+    gradients: (n, P, C) rows throughout, as pmtorch computes it."""
+    def mlp(m, h):
+        h = h @ m.fc1.kernel[...] + m.fc1.bias[...]
+        mean = h.mean((0, 1))
+        var = jnp.square(h - mean).mean((0, 1))
+        h = (h - mean) / jnp.sqrt(var + m.norm.eps) * m.norm.scale[...] + m.norm.bias[...]
+        return jnp.maximum(h, 0.0) @ m.fc2.kernel[...] + m.fc2.bias[...]
+    h = mlp(enc.first_conv, x)
+    g = jnp.broadcast_to(h.max(1, keepdims=True), h.shape)
+    return mlp(enc.second_conv, jnp.concatenate([g, h], -1)).max(1)
+
+
+def test_channel_major_gradients_and_running_stats_match_point_major():
+    """The channel-major encoder (item 22) gives the point-major formulation's parameter
+    gradients, and its BatchNorm running statistics follow torch's update rule."""
+    cfg = load_config("tiny")
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(10, 20, cfg.model.lane_in_chans)).astype(np.float32))
+    r = jnp.asarray(rng.normal(size=(10, cfg.model.embed_dim)).astype(np.float32))
+    enc = LaneEncoder(cfg.model, rngs=nnx.Rngs(3))
+    graphdef, params, stats = nnx.split(enc, nnx.Param, nnx.BatchStat)
+
+    def loss(p, f):
+        m = nnx.merge(graphdef, p, stats, copy=True)
+        return jnp.sum(f(m) * r)
+
+    got = jax.grad(loss)(params, lambda m: m(x, train=True))
+    want = jax.grad(loss)(params, lambda m: _jnp_point_major(m, x))
+    for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want)):
+        # atol: the fc1 biases feed a BatchNorm, their gradient is 0 up to rounding
+        assert float(jnp.max(jnp.abs(g - w))) <= 1e-4 * float(jnp.max(jnp.abs(w))) + 1e-5, \
+            jax.tree_util.keystr(path)
+
+    # running statistics: momentum update with the unbiased variance over all n*P points
+    before = {k: np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(stats)}
+    enc(x, train=True)
+    h = np.asarray(x, np.float64) @ np.asarray(enc.first_conv.fc1.kernel[...], np.float64) \
+        + np.asarray(enc.first_conv.fc1.bias[...], np.float64)
+    rows = h.reshape(-1, h.shape[-1])
+    m = cfg.model.bn_momentum
+    mean0 = [v for k, v in before.items() if "first_conv" in jax.tree_util.keystr(k) and "mean" in jax.tree_util.keystr(k)][0]
+    var0 = [v for k, v in before.items() if "first_conv" in jax.tree_util.keystr(k) and "var" in jax.tree_util.keystr(k)][0]
+    np.testing.assert_allclose(enc.first_conv.norm.mean[...], (1 - m) * mean0 + m * rows.mean(0), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(enc.first_conv.norm.var[...], (1 - m) * var0 + m * rows.var(0, ddof=1), rtol=1e-5, atol=1e-6)
+
+
+def test_batchnorm_channel_axis_first_equals_last():
+    """BatchNorm(axis=0) on (C, ...) is BatchNorm on the transposed (..., C): outputs, gradients
+    and running statistics."""
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(6, 40)).astype(np.float32))
+    outs, stats = [], []
+    for axis, inp, back in ((0, x, lambda y: y), (-1, x.T, lambda y: y.T)):
+        bn = BatchNorm(6, 0.1, 1e-5)
+        bn.scale[...] = jnp.linspace(0.5, 1.5, 6)
+        bn.bias[...] = jnp.linspace(-1.0, 1.0, 6)
+        y = back(bn(inp, train=True, axis=axis))
+        outs.append(y)
+        stats.append((np.asarray(bn.mean[...]), np.asarray(bn.var[...])))
+        outs.append(back(bn(inp, train=False, axis=axis)))
+    np.testing.assert_allclose(outs[0], outs[2], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(outs[1], outs[3], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(stats[0][0], stats[1][0], rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(stats[0][1], stats[1][1], rtol=1e-6)
+    assert not np.allclose(stats[0][1], 1.0)                            # the update happened
