@@ -15,7 +15,7 @@ import numpy as np
 from flax import nnx
 
 __all__ = [
-    "Frozen", "FrozenCopy", "split_key", "keep_mask", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear", "Conv1d", "conv1d", "layer_norm",
+    "Frozen", "FrozenCopy", "split_key", "keep_mask", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "Linear", "linear", "Conv1d", "conv1d", "layer_norm",
     "LayerNorm", "BatchNorm", "Mlp", "Attention", "Block",
 ]
 
@@ -183,9 +183,28 @@ def xavier_init():
 _uniform = uniform_init
 
 
+class Linear(nnx.Linear):
+    """nnx.Linear (the same leaves, kernel (in, out) and bias) applied to its input flattened to
+    rows, (..., in) -> (R, in) -> (..., out).
+
+    The same sums. What changes is the weight gradient's product: autodiff of the product on a
+    (B, L, in) input contracts two axes, B and L, of both operands, and XLA:CPU then fused a
+    transposed copy of the cotangent into the elementwise fusion that produces it (dropout's
+    mask hash and the norms' backward, evaluated per element in the transposed order). On
+    rows it is one (in, R) x (R, out) product. A transformer block's forward and backward got
+    8-16 % faster (docs/PERFORMANCE.md item 23).
+    """
+
+    def __call__(self, inputs, out_sharding=None):
+        if inputs.ndim <= 2:
+            return super().__call__(inputs, out_sharding)
+        y = super().__call__(inputs.reshape(-1, inputs.shape[-1]), out_sharding)
+        return y.reshape(*inputs.shape[:-1], y.shape[-1])
+
+
 def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
-           rngs: nnx.Rngs) -> nnx.Linear:
-    """nnx.Linear with an upstream initialisation (UPSTREAM_SPEC B.9, C.4).
+           rngs: nnx.Rngs) -> Linear:
+    """A Linear with an upstream initialisation (UPSTREAM_SPEC B.9, C.4).
 
     init: "xavier" (xavier-uniform kernel, zero bias), "xavier_fused3" (xavier on a fused
     (3*d_out, d_in) qkv matrix, zero bias), "torch" (torch default: kernel and bias
@@ -204,7 +223,7 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
         k = b = zeros
     else:
         raise ValueError(f"unknown linear init {init!r}")
-    return nnx.Linear(d_in, d_out, use_bias=bias, kernel_init=k, bias_init=b, rngs=rngs)
+    return Linear(d_in, d_out, use_bias=bias, kernel_init=k, bias_init=b, rngs=rngs)
 
 
 class Conv1d(nnx.Module):
