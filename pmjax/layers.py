@@ -192,7 +192,7 @@ class Linear(nnx.Linear):
     transposed copy of the cotangent into the elementwise fusion that produces it (dropout's
     mask hash and the norms' backward, evaluated per element in the transposed order). On
     rows it is one (in, R) x (R, out) product. A transformer block's forward and backward got
-    8-16 % faster (docs/PERFORMANCE.md item 23).
+    6-16 % faster (docs/PERFORMANCE.md item 23).
     """
 
     def __call__(self, inputs, out_sharding=None):
