@@ -1,6 +1,6 @@
-"""pmjax.lane_encoder.LaneEncoder against a NumPy transcription of upstream's PointNet
-(UPSTREAM_SPEC B.3): second_conv on concat([broadcast(max_P h), h]), BatchNorm batch statistics
-in training, running statistics in eval."""
+"""pmjax.lane_encoder.LaneEncoder (channel-major inside) against a transcription of upstream's
+point-major PointNet (UPSTREAM_SPEC B.3): second_conv on concat([broadcast(max_P h), h]),
+BatchNorm batch statistics in training, running statistics in eval."""
 
 import jax
 import jax.numpy as jnp
@@ -13,17 +13,25 @@ from pmjax.lane_encoder import LaneEncoder
 from pmjax.layers import BatchNorm
 
 
-def _np_point_mlp(mlp, x, train):
-    w1, b1 = np.asarray(mlp.fc1.kernel[...], np.float64), np.asarray(mlp.fc1.bias[...], np.float64)
-    h = x @ w1 + b1
-    if train:
-        mean, var = h.reshape(-1, h.shape[-1]).mean(0), h.reshape(-1, h.shape[-1]).var(0)
-    else:
-        mean, var = np.asarray(mlp.norm.mean[...]), np.asarray(mlp.norm.var[...])
-    h = (h - mean) / np.sqrt(var + mlp.norm.eps) * np.asarray(mlp.norm.scale[...]) \
-        + np.asarray(mlp.norm.bias[...])
-    h = np.maximum(h, 0.0)
-    return h @ np.asarray(mlp.fc2.kernel[...], np.float64) + np.asarray(mlp.fc2.bias[...])
+def _reference(enc, x, train, xp=np):
+    """Upstream's point-major PointNet: second_conv on concat([broadcast(max_P h), h]), the
+    (n, P, C) points as rows throughout, as pmtorch computes it. xp=np: in float64; xp=jnp:
+    traceable, for gradients."""
+    cast = (lambda v: np.asarray(v, np.float64)) if xp is np else (lambda v: v)
+
+    def mlp(m, h):
+        h = h @ cast(m.fc1.kernel[...]) + cast(m.fc1.bias[...])
+        if train:
+            mean = h.mean((0, 1))
+            var = xp.square(h - mean).mean((0, 1))
+        else:
+            mean, var = cast(m.norm.mean[...]), cast(m.norm.var[...])
+        h = (h - mean) / xp.sqrt(var + m.norm.eps) * cast(m.norm.scale[...]) + cast(m.norm.bias[...])
+        return xp.maximum(h, 0.0) @ cast(m.fc2.kernel[...]) + cast(m.fc2.bias[...])
+
+    h = mlp(enc.first_conv, x)
+    g = xp.broadcast_to(h.max(1, keepdims=True), h.shape)
+    return mlp(enc.second_conv, xp.concatenate([g, h], -1)).max(1)
 
 
 @pytest.mark.parametrize("train", [True, False])
@@ -36,25 +44,9 @@ def test_lane_encoder_matches_concat_reference(train):
         mlp.norm.mean[...] = jnp.linspace(-0.5, 0.5, d)
         mlp.norm.var[...] = jnp.linspace(0.5, 2.0, d)
     x = np.random.default_rng(0).normal(size=(12, 20, cfg.model.lane_in_chans)).astype(np.float32)
-    h = _np_point_mlp(enc.first_conv, x.astype(np.float64), train)
-    g = np.broadcast_to(h.max(1, keepdims=True), h.shape)
-    want = _np_point_mlp(enc.second_conv, np.concatenate([g, h], -1), train).max(1)
+    want = _reference(enc, x.astype(np.float64), train)
     got = np.asarray(enc(jnp.asarray(x), train=train))
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
-
-
-def _jnp_point_major(enc, x):
-    """The point-major concat formulation of upstream in jnp (train-mode BatchNorm), for
-    gradients: (n, P, C) rows throughout, as pmtorch computes it."""
-    def mlp(m, h):
-        h = h @ m.fc1.kernel[...] + m.fc1.bias[...]
-        mean = h.mean((0, 1))
-        var = jnp.square(h - mean).mean((0, 1))
-        h = (h - mean) / jnp.sqrt(var + m.norm.eps) * m.norm.scale[...] + m.norm.bias[...]
-        return jnp.maximum(h, 0.0) @ m.fc2.kernel[...] + m.fc2.bias[...]
-    h = mlp(enc.first_conv, x)
-    g = jnp.broadcast_to(h.max(1, keepdims=True), h.shape)
-    return mlp(enc.second_conv, jnp.concatenate([g, h], -1)).max(1)
 
 
 def test_channel_major_gradients_and_running_stats_match_point_major():
@@ -72,28 +64,26 @@ def test_channel_major_gradients_and_running_stats_match_point_major():
         return jnp.sum(f(m) * r)
 
     got = jax.grad(loss)(params, lambda m: m(x, train=True))
-    want = jax.grad(loss)(params, lambda m: _jnp_point_major(m, x))
+    want = jax.grad(loss)(params, lambda m: _reference(m, x, True, jnp))
     for (path, g), w in zip(jax.tree_util.tree_leaves_with_path(got), jax.tree.leaves(want)):
         # atol: the fc1 biases feed a BatchNorm, their gradient is 0 up to rounding
         assert float(jnp.max(jnp.abs(g - w))) <= 1e-4 * float(jnp.max(jnp.abs(w))) + 1e-5, \
             jax.tree_util.keystr(path)
 
     # running statistics: momentum update with the unbiased variance over all n*P points
-    before = {k: np.asarray(v) for k, v in jax.tree_util.tree_leaves_with_path(stats)}
+    mean0, var0 = np.asarray(enc.first_conv.norm.mean[...]), np.asarray(enc.first_conv.norm.var[...])
     enc(x, train=True)
     h = np.asarray(x, np.float64) @ np.asarray(enc.first_conv.fc1.kernel[...], np.float64) \
         + np.asarray(enc.first_conv.fc1.bias[...], np.float64)
     rows = h.reshape(-1, h.shape[-1])
     m = cfg.model.bn_momentum
-    mean0 = [v for k, v in before.items() if "first_conv" in jax.tree_util.keystr(k) and "mean" in jax.tree_util.keystr(k)][0]
-    var0 = [v for k, v in before.items() if "first_conv" in jax.tree_util.keystr(k) and "var" in jax.tree_util.keystr(k)][0]
     np.testing.assert_allclose(enc.first_conv.norm.mean[...], (1 - m) * mean0 + m * rows.mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(enc.first_conv.norm.var[...], (1 - m) * var0 + m * rows.var(0, ddof=1), rtol=1e-5, atol=1e-6)
 
 
 def test_batchnorm_channel_axis_first_equals_last():
-    """BatchNorm(axis=0) on (C, ...) is BatchNorm on the transposed (..., C): outputs, gradients
-    and running statistics."""
+    """BatchNorm(axis=0) on (C, ...) is BatchNorm on the transposed (..., C): outputs in training
+    and eval, and running statistics."""
     x = jnp.asarray(np.random.default_rng(2).normal(size=(6, 40)).astype(np.float32))
     outs, stats = [], []
     for axis, inp, back in ((0, x, lambda y: y), (-1, x.T, lambda y: y.T)):
