@@ -229,8 +229,9 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
 class Conv1d(nnx.Module):
     """1-D convolution on (B, L, C) with nnx.Conv's leaves: kernel (K, I, O), bias (O,).
 
-    im2col: the K shifted (strided) slices concatenated to (B, L', K*I) and one matmul with
-    the (K*I, O) kernel. On XLA:CPU this beat lax.conv_general_dilated (whose kernel- and
+    im2col: the K shifted (strided) slices concatenated to (B, L', K*I) and one matmul of its
+    B*L' rows with the (K*I, O) kernel (rows, like Linear, so that the weight gradient
+    contracts one axis). On XLA:CPU this beat lax.conv_general_dilated (whose kernel- and
     input-gradient convolutions were ~0.3 s of a RealMotion train step) and K separate
     shifted matmuls (docs/PERFORMANCE.md, "pmjax step profile"). torch Conv1d default init
     U(+-1/sqrt(I * K)).
@@ -249,8 +250,9 @@ class Conv1d(nnx.Module):
         out_len = (x.shape[1] + 2 * p - K) // s + 1
         xp = jnp.pad(x, ((0, 0), (p, p), (0, 0)))
         cols = jnp.concatenate([xp[:, k:k + s * (out_len - 1) + 1:s] for k in range(K)], -1)
-        y = jnp.einsum("nlc,co->nlo", cols, w.reshape(K * w.shape[1], w.shape[2]),
-                       precision=jax.lax.Precision.HIGHEST)                 # (B, L', O)
+        # one (B*L', K*I) x (K*I, O) product on rows, as in Linear (item 24)
+        y = jnp.dot(cols.reshape(-1, cols.shape[-1]), w.reshape(K * w.shape[1], w.shape[2]),
+                    precision=jax.lax.Precision.HIGHEST).reshape(x.shape[0], out_len, -1)
         return y + self.bias[...] if self.bias is not None else y
 
 
