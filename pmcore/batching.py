@@ -17,7 +17,8 @@ from .config import DataConfig
 from .contract import BATCH_FIELDS, META_FIELDS, ContractError, validate_batch
 
 __all__ = ["collate", "bucket", "epoch_order", "shard_indices", "batch_indices",
-           "bucket_shapes", "BatchLoader"]
+           "bucket_shapes", "BatchLoader", "PACK_BUCKETS", "PACK_MULTIPLE", "pack_sizes",
+           "pack_size"]
 
 # Which axis of a BATCH_FIELDS array (after dropping B) is N or M, for padding.
 _PAD_AXIS = {}
@@ -34,6 +35,27 @@ def _data_cfg(cfg) -> DataConfig:
 def bucket(n: int, multiple: int) -> int:
     """n rounded up to a multiple of `multiple`, at least one multiple."""
     return max(1, -(-int(n) // multiple)) * multiple
+
+
+# The LLM block's packed token rows (pmjax.packing, and pmtorch.packing where shapes must stay
+# few): k / PACK_BUCKETS of the (B, S) grid, k = 1 .. PACK_BUCKETS, each rounded up to a multiple
+# of PACK_MULTIPLE. Each size is one more compiled copy of the block in pmjax (4 keeps compile
+# short); matrix units prefer multiples of 16 rows.
+PACK_BUCKETS = 4
+PACK_MULTIPLE = 16
+
+
+def pack_sizes(total: int, buckets: int = PACK_BUCKETS, multiple: int = PACK_MULTIPLE) -> tuple[int, ...]:
+    """Increasing packed sizes for a grid of `total` tokens; the last is `total`."""
+    sizes = {min(total, -(-(total * k // buckets) // multiple) * multiple) for k in range(1, buckets + 1)}
+    return tuple(sorted(sizes | {total}))
+
+
+def pack_size(count: int, total: int) -> int:
+    """The smallest of `pack_sizes(total)` that holds `count` rows (0 <= count <= total)."""
+    if not 0 <= count <= total:
+        raise ValueError(f"pack_size: {count} rows do not fit a grid of {total}")
+    return next(t for t in pack_sizes(total) if t >= count)
 
 
 def collate(samples: Sequence[dict], cfg) -> dict:

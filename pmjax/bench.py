@@ -20,6 +20,7 @@ import numpy as np
 from flax import nnx
 
 from pmcore import bench as pb
+from pmcore.batching import pack_size
 from pmcore.contract import frame, model_arrays
 
 from .model import build_model
@@ -122,7 +123,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
     x = jax.random.normal(jax.random.key(0), (B, S, cfg.llm.hidden_size))
     per_scene = np.asarray(kv.sum(1), np.int64)
     T = int(per_scene.sum())
-    Tb = min(t for t in _pack_sizes(B * S) if t >= T)
+    Tb = pack_size(T, B * S)
     useful = pb.llm_flops(cfg.llm, T, int((per_scene ** 2).sum()))
     graphdef, state = nnx.split(model.llm)
 
@@ -162,11 +163,6 @@ def _use_fast_llm(model, cfg) -> bool:
     """Whether the model's LLMStack runs packing.fast_llm (llm.pack_tokens; pmjax.llm routes it)."""
     return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
                 getattr(model.llm, "handles_pack_tokens", False))
-
-
-def _pack_sizes(total):
-    from .packing import pack_sizes
-    return pack_sizes(total)
 
 
 def compiled_shapes(jitted) -> int | None:

@@ -41,20 +41,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from pmcore.batching import PACK_BUCKETS, PACK_MULTIPLE, pack_sizes  # the shared sizes
 from pmjax.layers import Frozen, FrozenCopy
 
 __all__ = ["PACK_BUCKETS", "PACK_MULTIPLE", "pack_sizes", "fast_llm", "store_frozen",
            "store_transposed", "refresh_transposed"]
-
-PACK_BUCKETS = 4      # packed sizes per grid: k / PACK_BUCKETS of B * S, k = 1 .. PACK_BUCKETS
-                      # (each size is one more compiled copy of the block; 4 keeps compile short)
-PACK_MULTIPLE = 16    # each rounded up to a multiple of this
-
-
-def pack_sizes(total: int, buckets: int = PACK_BUCKETS, multiple: int = PACK_MULTIPLE) -> tuple[int, ...]:
-    """Increasing static packed sizes for a grid of `total` tokens; the last is `total`."""
-    sizes = {min(total, -(-(total * k // buckets) // multiple) * multiple) for k in range(1, buckets + 1)}
-    return tuple(sorted(sizes | {total}))
 
 
 def store_frozen(stack: nnx.Module, dtype) -> int:

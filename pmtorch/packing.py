@@ -7,6 +7,12 @@ real tokens (padded positions of the result are zero when packing):
   projections and the MLP (98 % of the FLOPs) run on real tokens only; attention runs within
   each scene on the (B, S) grid (q, k, v scattered back, B * S^2 score pairs rather than the
   T^2 of a segment mask over the packed rows).
+- bucketed rows (`bucketed_rows`: on an Ascend NPU, which compiles its kernels per shape;
+  `PM_PACK_BUCKETS=1` / `0` forces it on / off): the T rows are padded to the smallest of
+  `pmcore.batching.pack_sizes(B * S)` that holds them (pmjax's sizes), and the last layer's
+  query rows likewise, so a (B, S) grid meets at most PACK_BUCKETS row counts. The padding
+  rows read grid slot 0 and are written to a slot past the grid, which `unpack` drops: the
+  same values and gradients.
 - pack=False: the padded (B, S, H) grid, key-padding masked, for comparison.
 - GQA: q is viewed as (B, Hkv, r, S, Dh) and scored against k (B, Hkv, S, Dh) by einsum;
   K/V are never repeated.
@@ -37,8 +43,10 @@ import os
 import torch
 import torch.nn.functional as F
 
-__all__ = ["pack_plan", "pack", "unpack", "fast_llm", "cast_weights", "FrozenMatrix", "lin",
-           "prepack_available"]
+from pmcore.batching import pack_size
+
+__all__ = ["pack_plan", "pack", "unpack", "bucketed_rows", "fast_llm", "cast_weights",
+           "FrozenMatrix", "lin", "prepack_available"]
 
 _MATRICES = ("q", "k", "v", "o", "gate", "up", "down")
 # float32: the pre-packed forward is used up to this many rows (the products' rows: tokens)
@@ -58,9 +66,38 @@ def pack(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 
 def unpack(y: torch.Tensor, index: torch.Tensor, B: int, S: int) -> torch.Tensor:
-    """y (T, H) -> (B, S, H) with y at `index` and zeros elsewhere (differentiable)."""
-    out = y.new_zeros(B * S, y.shape[-1])
-    return out.index_copy(0, index, y).view(B, S, -1)
+    """y (T, H) -> (B, S, H) with y at `index` and zeros elsewhere (differentiable). Rows whose
+    index is B * S (padding rows, `_Rows`) are dropped."""
+    out = y.new_zeros(B * S + 1, y.shape[-1])
+    return out.index_copy(0, index, y)[:B * S].view(B, S, -1)
+
+
+def bucketed_rows(device: torch.device) -> bool:
+    """Whether fast_llm pads its packed rows to bucketed counts: PM_PACK_BUCKETS "1" / "0" if
+    set, else on an Ascend NPU only (elsewhere the exact count costs nothing)."""
+    env = os.environ.get("PM_PACK_BUCKETS")
+    if env in ("0", "1"):
+        return env == "1"
+    return device.type == "npu"
+
+
+class _Rows:
+    """Packed rows of a (B, S) grid of `total` slots: `gather` (rows,) reads the grid (padding
+    rows read slot 0), `scatter` (rows,) writes it (padding rows write slot `total`, which
+    `unpack` drops). Without `rows` both are the exact index (T,)."""
+
+    def __init__(self, index: torch.Tensor, total: int, rows: int | None = None):
+        pad = 0 if rows is None else rows - index.numel()
+        self.gather = torch.cat([index, index.new_zeros(pad)]) if pad else index
+        self.scatter = torch.cat([index, index.new_full((pad,), total)]) if pad else index
+        self.total = total
+
+    def subset(self, picks: torch.Tensor, rows: int | None = None):
+        """picks (Tq,): positions among the real rows. Returns (picks padded with position 0 to
+        `rows`, to select packed rows; the subset's _Rows on the grid)."""
+        pad = 0 if rows is None else rows - picks.numel()
+        sub = _Rows(self.gather.index_select(0, picks), self.total, rows)
+        return (torch.cat([picks, picks.new_zeros(pad)]) if pad else picks), sub
 
 
 def prepack_available(device: torch.device, dtype: torch.dtype) -> bool:
@@ -194,23 +231,23 @@ def _mlp(x, w, cfg, dtype):
     return lin(F.silu(lin(h, w["gate"])) * lin(h, w["up"]), w["down"])
 
 
-def _packed_layer(h, w, cfg, kv_valid, index, q_rows, dtype):
-    """One layer on packed rows: h (T, H) float32 at grid positions `index` (T,) of the
+def _packed_layer(h, w, cfg, kv_valid, rows, queries, dtype):
+    """One layer on packed rows: h (T, H) float32 at the grid slots `rows` (_Rows) of the
     (B, S) grid `kv_valid`. Projections and the MLP run on packed rows; attention runs per
     scene on the (B, S) grid (B * S^2 score pairs instead of T^2 for a (T, T) segment mask).
-    q_rows (Tq,) selects the rows whose outputs are wanted (None: all); keys are all T rows.
-    Returns (Tq, H)."""
+    queries: None (every row's output is wanted) or (picks (Tq,) rows of h, their _Rows);
+    keys are all T rows. Returns (Tq, H)."""
     B, S = kv_valid.shape
     Hq, Hkv, Dh = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    picks, q_rows = (None, rows) if queries is None else queries
     hn = _rms(h, w["in_norm"], cfg.rms_eps).to(dtype)                         # (T, H)
-    h_q = hn if q_rows is None else hn.index_select(0, q_rows)               # (Tq, H)
-    q_index = index if q_rows is None else index.index_select(0, q_rows)
-    q = unpack(lin(h_q, w["q"], w["qb"]), q_index, B, S).view(B, S, Hkv, Hq // Hkv, Dh)
-    k = unpack(lin(hn, w["k"], w["kb"]), index, B, S).view(B, S, Hkv, Dh)
-    v = unpack(lin(hn, w["v"], w["vb"]), index, B, S).view(B, S, Hkv, Dh)
+    h_q = hn if picks is None else hn.index_select(0, picks)                 # (Tq, H)
+    q = unpack(lin(h_q, w["q"], w["qb"]), q_rows.scatter, B, S).view(B, S, Hkv, Hq // Hkv, Dh)
+    k = unpack(lin(hn, w["k"], w["kb"]), rows.scatter, B, S).view(B, S, Hkv, Dh)
+    v = unpack(lin(hn, w["v"], w["vb"]), rows.scatter, B, S).view(B, S, Hkv, Dh)
     o = _scene_attention(q, k, v, kv_valid[:, None, None, None, :], dtype)    # (B, S, Hq*Dh)
-    o = pack(o, q_index)                                                      # (Tq, Hq*Dh)
-    x = (h if q_rows is None else h.index_select(0, q_rows)) + lin(o, w["o"], w["ob"])
+    o = pack(o, q_rows.gather)                                                # (Tq, Hq*Dh)
+    x = (h if picks is None else h.index_select(0, picks)) + lin(o, w["o"], w["ob"])
     return x + _mlp(x, w, cfg, dtype)
 
 
@@ -241,15 +278,18 @@ def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_
                     taps[f"llm.layers.{j}"] = h
             return _rms(h, stack.norm.weight, cfg.rms_eps)
         index, _ = pack_plan(kv_valid)
-        h = pack(x.float(), index)                                            # (T, H)
-        out_index = index
+        bucketed = bucketed_rows(x.device)
+        size = (lambda n: pack_size(n, B * S)) if bucketed else (lambda n: None)
+        rows = _Rows(index, B * S, size(index.numel()))
+        h = pack(x.float(), rows.gather)                                      # (T, H)
+        out, queries = rows, None
         for j, w in enumerate(weights):
-            q_rows = None
             if query_valid is not None and j == len(weights) - 1:
-                q_rows = (query_valid & kv_valid).reshape(-1).index_select(0, index)
-                q_rows = q_rows.nonzero().squeeze(1)                          # (Tq,)
-                out_index = index.index_select(0, q_rows)
-            h = _packed_layer(h, w, cfg, kv_valid, index, q_rows, dtype).float()
+                picks = (query_valid & kv_valid).reshape(-1).index_select(0, index)
+                picks = picks.nonzero().squeeze(1)                            # (Tq,)
+                queries = rows.subset(picks, size(picks.numel()))
+                out = queries[1]
+            h = _packed_layer(h, w, cfg, kv_valid, rows, queries, dtype).float()
             if taps is not None:
-                taps[f"llm.layers.{j}"] = unpack(h, out_index, B, S)
-        return unpack(_rms(h, stack.norm.weight, cfg.rms_eps), out_index, B, S)
+                taps[f"llm.layers.{j}"] = unpack(h, out.scatter, B, S)
+        return unpack(_rms(h, stack.norm.weight, cfg.rms_eps), out.scatter, B, S)

@@ -366,6 +366,61 @@ def test_torch_packed_query_subset(layers):
     assert g_sub[kv & ~wanted].abs().max().item() > 0       # unwanted tokens act as keys
 
 
+@pytest.mark.parametrize("queries", [False, True])
+def test_torch_bucketed_rows_equal_exact_rows(monkeypatch, queries):
+    """PM_PACK_BUCKETS=1 (the default on an Ascend NPU): the packed rows, and the last layer's
+    query rows, padded to pmcore.batching.pack_sizes(B * S). Every product of the block sees
+    one of those row counts, and the outputs and input gradients equal the exact packing's
+    (padding rows read slot 0 and are dropped; padded slots stay zero)."""
+    import types
+
+    import torch
+
+    from pmcore.batching import pack_size, pack_sizes
+    from pmtorch import packing
+
+    cfg, stack, kv, wanted, x, gen = _block_case(3)
+    qv = wanted if queries else None
+    B, S = kv.shape
+    T, Tq = int(kv.sum()), int(wanted.sum())
+    assert pack_size(T, B * S) > T and (not queries or pack_size(Tq, B * S) > Tq)  # pads here
+    r = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen)
+    out = {}
+    for mode in ("0", "1"):
+        monkeypatch.setenv("PM_PACK_BUCKETS", mode)
+        seen, linear = [], torch.nn.functional.linear
+        with monkeypatch.context() as m:
+            m.setattr(packing.F, "linear", lambda a, w, b=None: (seen.append(a.shape[0]), linear(a, w, b))[1])
+            y = packing.fast_llm(stack, x, kv, pack_tokens=True, query_valid=qv)
+        g, = torch.autograd.grad((y * r).sum(), x)
+        out[mode] = (y.detach(), g, set(seen))
+    (y0, g0, rows0), (y1, g1, rows1) = out["0"], out["1"]
+    assert rows0 == ({T, Tq} if queries else {T})
+    assert rows1 == ({pack_size(T, B * S), pack_size(Tq, B * S)} if queries else {pack_size(T, B * S)})
+    assert rows1 <= set(pack_sizes(B * S))
+    keep = wanted if queries else kv
+    assert (y1 - y0).abs().max().item() < 1e-6
+    assert y1[~keep].abs().max().item() == 0.0
+    assert (g1 - g0).abs().max().item() < 1e-6
+    assert g1[~kv].abs().max().item() == 0.0
+    # the policy: on an NPU by default, forced either way by the variable
+    monkeypatch.delenv("PM_PACK_BUCKETS")
+    npu, cpu = types.SimpleNamespace(type="npu"), torch.device("cpu")
+    assert packing.bucketed_rows(npu) and not packing.bucketed_rows(cpu)
+    monkeypatch.setenv("PM_PACK_BUCKETS", "0")
+    assert not packing.bucketed_rows(npu)
+
+
+def test_pack_size_is_the_smallest_bucket_that_holds():
+    from pmcore.batching import pack_size, pack_sizes
+
+    assert pack_sizes(896) == (224, 448, 672, 896)
+    assert pack_sizes(88) == (32, 48, 80, 88)          # 22 -> 32, 44 -> 48, 66 -> 80
+    assert [pack_size(n, 896) for n in (0, 224, 225, 664, 673, 896)] == [224, 224, 448, 672, 896, 896]
+    with pytest.raises(ValueError, match="897 rows do not fit a grid of 896"):
+        pack_size(897, 896)
+
+
 @pytest.mark.parametrize("pack", [True, False])
 @pytest.mark.parametrize("layers", [[0], [0, 1]])
 def test_torch_model_need_memory_false_same_heads(pack, layers):
