@@ -129,9 +129,11 @@ class ModelConfig:
         plus one all-zero lane that stands, in the BatchNorm statistics and in the output, for
         every all-zero (padded) lane of the batch. The same values as encoding every slot (to
         float32 rounding); on the anchor batch about 35 % less agent encoder and 23 % less lane
-        encoder work. pmjax always encodes every slot (its shapes are static), and so does
-        pmtorch on an Ascend NPU (row counts that change every batch would make it compile
-        kernels for each new shape).
+        encoder work. pmjax always encodes every slot (its shapes are static). On an Ascend
+        NPU, which compiles kernels per shape, pmtorch pads each encoder's rows to the
+        smallest of `pmcore.batching.pack_sizes` that holds them (padding rows dropped, of
+        multiplicity 0 in the statistics), as it does the frozen block's packed rows
+        (`PM_PACK_BUCKETS`, pmtorch.packing.bucketed_rows).
     """
 
     embed_dim: int = 128

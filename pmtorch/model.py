@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from pmcore.batching import pack_size
 from pmcore.config import Config
 from pmcore.llm_weights import resolve_llm_weights
 
@@ -23,7 +24,7 @@ from .init import init_weights
 from .lane_encoder import LaneEncoder
 from .layers import Block, Mlp
 from .llm import LLMStack
-from .packing import pack_plan, unpack
+from .packing import Rows, bucketed_rows, pack_plan, unpack
 from .stream import InteractionModule
 
 __all__ = ["PanguMotion", "build_model", "to_tensors", "rotation"]
@@ -100,21 +101,25 @@ class PanguMotion(nn.Module):
     def frozen_parameters(self):
         return [p for p in self.parameters() if not p.requires_grad]
 
-    def _lanes(self, lane_in: torch.Tensor) -> torch.Tensor:
+    def _lanes(self, lane_in: torch.Tensor, bucketed: bool = False) -> torch.Tensor:
         """The lane encoder on (n, P, C) rows -> (n, D), all-zero rows (padded lanes) encoded
         once: one zero row with multiplicity z (their count) in the BatchNorm statistics, its
         output copied to each of them. Every point of an all-zero lane is the same, so these
-        are the statistics and outputs of encoding all n rows."""
+        are the statistics and outputs of encoding all n rows. bucketed: the R + 1 rows padded
+        to `pack_size(R + 1, n)` with zero rows of multiplicity 0 (outputs dropped)."""
         n, P, C = lane_in.shape
         rows = lane_in.ne(0).flatten(1).any(1).nonzero().squeeze(1)               # (R,)
-        z = n - rows.numel()
-        if z == 0 or rows.numel() == 0:
+        R = rows.numel()
+        z = n - R
+        if z == 0 or R == 0:
             return self.lane_embed(lane_in)
-        x = torch.cat([lane_in.index_select(0, rows), lane_in.new_zeros(1, P, C)])
-        mult = torch.ones(rows.numel() + 1, device=x.device, dtype=x.dtype)
-        mult[-1] = z
-        y = self.lane_embed(x, mult=mult)                                       # (R + 1, D)
-        return y[-1:].repeat(n, 1).index_copy(0, rows, y[:-1])
+        extra = pack_size(R + 1, n) - R if bucketed else 1                      # zero rows
+        x = torch.cat([lane_in.index_select(0, rows), lane_in.new_zeros(extra, P, C)])
+        mult = torch.ones(R + extra, device=x.device, dtype=x.dtype)
+        mult[R] = z
+        mult[R + 1:] = 0
+        y = self.lane_embed(x, mult=mult)                                       # (R + extra, D)
+        return y[R:R + 1].repeat(n, 1).index_copy(0, rows, y[:R])
 
     def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
                 taps: bool = False, need_memory: bool = True):
@@ -141,10 +146,12 @@ class PanguMotion(nn.Module):
                           x_valid[..., None]], dim=-1)
         hist = hist.reshape(B * N, T, -1).transpose(1, 2)
         a_valid = f["x_key_valid"]
-        pack = cfg.model.pack_encoders and dev.type != "npu"   # Ascend compiles per shape
+        pack = cfg.model.pack_encoders
+        bucketed = pack and bucketed_rows(dev)   # on an NPU: row counts from pack_sizes only
         rows = pack_plan(a_valid)[0] if pack else None
         if rows is not None and rows.numel():   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
-            actor = unpack(self.hist_embed(hist.index_select(0, rows)), rows, B, N)
+            sel = Rows(rows, B * N, pack_size(rows.numel(), B * N) if bucketed else None)
+            actor = unpack(self.hist_embed(hist.index_select(0, sel.gather)), sel.scatter, B, N)
         else:
             actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
         tap("hist_embed", actor)
@@ -154,7 +161,7 @@ class PanguMotion(nn.Module):
         l_valid = f["lane_valid"].to(dt)[..., None]
         lane_in = torch.cat([f["lane_positions"] * l_valid - f["lane_centers"][:, :, None],
                              l_valid], dim=-1).reshape(B * M, P, -1)
-        lane = self._lanes(lane_in) if pack else self.lane_embed(lane_in)
+        lane = self._lanes(lane_in, bucketed) if pack else self.lane_embed(lane_in)
         lane = lane.view(B, M, -1)
         tap("lane_embed", lane)
 

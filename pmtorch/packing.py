@@ -45,7 +45,7 @@ import torch.nn.functional as F
 
 from pmcore.batching import pack_size
 
-__all__ = ["pack_plan", "pack", "unpack", "bucketed_rows", "fast_llm", "cast_weights",
+__all__ = ["pack_plan", "pack", "unpack", "bucketed_rows", "Rows", "fast_llm", "cast_weights",
            "FrozenMatrix", "lin", "prepack_available"]
 
 _MATRICES = ("q", "k", "v", "o", "gate", "up", "down")
@@ -67,7 +67,7 @@ def pack(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
 
 def unpack(y: torch.Tensor, index: torch.Tensor, B: int, S: int) -> torch.Tensor:
     """y (T, H) -> (B, S, H) with y at `index` and zeros elsewhere (differentiable). Rows whose
-    index is B * S (padding rows, `_Rows`) are dropped."""
+    index is B * S (padding rows, `Rows`) are dropped."""
     out = y.new_zeros(B * S + 1, y.shape[-1])
     return out.index_copy(0, index, y)[:B * S].view(B, S, -1)
 
@@ -81,7 +81,7 @@ def bucketed_rows(device: torch.device) -> bool:
     return device.type == "npu"
 
 
-class _Rows:
+class Rows:
     """Packed rows of a (B, S) grid of `total` slots: `gather` (rows,) reads the grid (padding
     rows read slot 0), `scatter` (rows,) writes it (padding rows write slot `total`, which
     `unpack` drops). Without `rows` both are the exact index (T,)."""
@@ -94,9 +94,9 @@ class _Rows:
 
     def subset(self, picks: torch.Tensor, rows: int | None = None):
         """picks (Tq,): positions among the real rows. Returns (picks padded with position 0 to
-        `rows`, to select packed rows; the subset's _Rows on the grid)."""
+        `rows`, to select packed rows; the subset's Rows on the grid)."""
         pad = 0 if rows is None else rows - picks.numel()
-        sub = _Rows(self.gather.index_select(0, picks), self.total, rows)
+        sub = Rows(self.gather.index_select(0, picks), self.total, rows)
         return (torch.cat([picks, picks.new_zeros(pad)]) if pad else picks), sub
 
 
@@ -232,10 +232,10 @@ def _mlp(x, w, cfg, dtype):
 
 
 def _packed_layer(h, w, cfg, kv_valid, rows, queries, dtype):
-    """One layer on packed rows: h (T, H) float32 at the grid slots `rows` (_Rows) of the
+    """One layer on packed rows: h (T, H) float32 at the grid slots `rows` (Rows) of the
     (B, S) grid `kv_valid`. Projections and the MLP run on packed rows; attention runs per
     scene on the (B, S) grid (B * S^2 score pairs instead of T^2 for a (T, T) segment mask).
-    queries: None (every row's output is wanted) or (picks (Tq,) rows of h, their _Rows);
+    queries: None (every row's output is wanted) or (picks (Tq,) rows of h, their Rows);
     keys are all T rows. Returns (Tq, H)."""
     B, S = kv_valid.shape
     Hq, Hkv, Dh = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
@@ -280,7 +280,7 @@ def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_
         index, _ = pack_plan(kv_valid)
         bucketed = bucketed_rows(x.device)
         size = (lambda n: pack_size(n, B * S)) if bucketed else (lambda n: None)
-        rows = _Rows(index, B * S, size(index.numel()))
+        rows = Rows(index, B * S, size(index.numel()))
         h = pack(x.float(), rows.gather)                                      # (T, H)
         out, queries = rows, None
         for j, w in enumerate(weights):

@@ -282,16 +282,21 @@ def test_pack_tokens_same_outputs_and_gradients():
         torch.testing.assert_close(g0[k], g1[k], atol=1e-5, rtol=1e-4, msg=k)
 
 
-def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats():
+@pytest.mark.parametrize("bucketed", [False, True])
+def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats(monkeypatch, bucketed):
     """model.pack_encoders (the default) runs the agent encoder on the valid agents' rows only,
     as upstream does, and the lane encoder on the non-zero lanes plus one all-zero lane that
     stands for the padded ones; loss, outputs, trainable gradients and the BatchNorm running
     statistics equal encoding every slot. Float64, so that summation order (threads) cannot
-    hide a wrong count behind float32 rounding (about 1e-5 of the lane inputs' scale)."""
+    hide a wrong count behind float32 rounding (about 1e-5 of the lane inputs' scale).
+    bucketed (PM_PACK_BUCKETS=1, the NPU default): each encoder's rows padded to the smallest
+    of pack_sizes that holds them (agents 12 of 18 slots -> 16, lanes 14 + 1 of 21 -> 16), the
+    padding rows of multiplicity 0: the same values."""
     from pmtorch.loss import clip_loss
+    monkeypatch.setenv("PM_PACK_BUCKETS", "1" if bucketed else "0")
     cfgs = [tiny(*NO_DROP, "model.pack_encoders=false"), tiny(*NO_DROP)]
     assert cfgs[1].model.pack_encoders
-    b = fake_batch(cfgs[0], B=3, N=6, M=7, n_valid=[6, 2, 4], m_valid=[7, 3, 5], seed=5)
+    b = fake_batch(cfgs[0], B=3, N=6, M=7, n_valid=[6, 2, 4], m_valid=[7, 3, 4], seed=5)
     G = cfgs[0].data.num_frames
     res = []
     for cfg in cfgs:
@@ -306,7 +311,10 @@ def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats():
                                       if p.requires_grad}, bn))
     (r0, l0, o0, g0, bn0), (r1, l1, o1, g1, bn1) = res
     assert r0 == {"agents": [3 * 6] * G, "lanes": [3 * 7] * G}           # every slot
-    assert r1 == {"agents": [6 + 2 + 4] * G, "lanes": [7 + 3 + 5 + 1] * G}
+    if bucketed:
+        assert r1 == {"agents": [16] * G, "lanes": [16] * G}
+    else:
+        assert r1 == {"agents": [6 + 2 + 4] * G, "lanes": [7 + 3 + 4 + 1] * G}
     assert l0.dtype == torch.float64
     torch.testing.assert_close(l0, l1, atol=1e-12, rtol=1e-12)
     for k in ("y_hat", "pi", "y_hat_others"):
