@@ -18,6 +18,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from pmcore.envhelp import environment_help
+
 __all__ = ["main", "build_parser"]
 
 
@@ -29,7 +31,10 @@ def _layers(text: str) -> list[int]:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="parity", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="parity", description=__doc__.split("\n")[0],
+                                 epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK",
+                                                         "PM_PACK_BUCKETS", "XLA_FLAGS"),
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
     conv = sub.add_parser("convert", help="convert weights").add_subparsers(dest="what", required=True)
     for kind, default in (("pangu", "25"), ("llama", "31")):

@@ -20,11 +20,15 @@ import json
 import sys
 from pathlib import Path
 
+from pmcore.envhelp import environment_help
+
 __all__ = ["main"]
 
 
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="pmjax", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="pmjax", description=__doc__.split("\n\n")[0],
+                                epilog=environment_help("PM_MALLOC_TUNE", "XLA_FLAGS"),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
     for name in ("train", "eval", "predict", "info"):
         s = sub.add_parser(name)

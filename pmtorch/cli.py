@@ -24,6 +24,7 @@ import warnings
 from pathlib import Path
 
 import pmtorch  # noqa: F401  (sets TORCH_DEVICE_BACKEND_AUTOLOAD before torch is imported)
+from pmcore.envhelp import environment_help
 
 __all__ = ["main", "build_parser"]
 
@@ -231,7 +232,10 @@ COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info,
             "bench": _bench}
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
+                                epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS",
+                                                        "TORCH_DEVICE_BACKEND_AUTOLOAD"),
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(s, data: bool = True):

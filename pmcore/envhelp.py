@@ -1,0 +1,32 @@
+"""The environment variables the CLIs read, for their `--help` epilogs (one text per variable)."""
+
+from __future__ import annotations
+
+__all__ = ["ENV_VARS", "environment_help"]
+
+ENV_VARS = {
+    "PM_MALLOC_TUNE": ("=0", "leave glibc's malloc (and pmjax's CPU dispatch) alone; default: "
+                              "freed memory stays in the process and pmjax runs CPU programs on "
+                              "the calling thread (pmcore/malloc.py, pmjax/host.py)"),
+    "PM_PREPACK": ("=0", "do not keep pmtorch's frozen matrices pre-packed for oneDNN on CPU "
+                          "(bfloat16 always, float32 for few-row products; pmtorch/packing.py)"),
+    "PM_PACK_BUCKETS": ("=1", "pmtorch pads its packed rows (the frozen block's tokens, the "
+                               "encoders' valid rows) to pmcore.batching.pack_sizes, as it does by "
+                               "default on an Ascend NPU (=0 turns that off)"),
+    "TORCH_DEVICE_BACKEND_AUTOLOAD": ("", "set to 0 by `import pmtorch` when torch-npu is "
+                                          "installed, so that `import torch` works without "
+                                          "Huawei's CANN"),
+    "XLA_FLAGS": ("", "passed to XLA as usual (parity check sets fast-compile flags when unset)"),
+}
+
+
+def environment_help(*names: str, width: int = 92) -> str:
+    """An argparse epilog (RawDescriptionHelpFormatter) listing `names` from ENV_VARS."""
+    import textwrap
+
+    lines = ["environment variables:"]
+    for name in names:
+        value, text = ENV_VARS[name]
+        lines.append(f"  {name}{value}")
+        lines += textwrap.wrap(text, width, initial_indent=" " * 6, subsequent_indent=" " * 6)
+    return "\n".join(lines)

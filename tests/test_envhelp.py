@@ -1,0 +1,38 @@
+"""Every environment variable the packages read is explained by the CLIs' --help."""
+
+import re
+from pathlib import Path
+
+from pmcore.envhelp import ENV_VARS, environment_help
+
+ROOT = Path(__file__).resolve().parents[1]
+READ = re.compile(r"""environ(?:\.get\(|\[)\s*["'](PM_[A-Z_]+)["']""")
+
+
+def _read_by_the_code() -> set[str]:
+    names = set()
+    for pkg in ("pmcore", "pmjax", "pmtorch", "parity"):
+        for path in (ROOT / pkg).rglob("*.py"):
+            names |= set(READ.findall(path.read_text()))
+    return names
+
+
+def test_every_variable_read_is_in_the_help():
+    from parity.cli import build_parser as parity_parser
+    from pmjax.cli import _parser as pmjax_parser
+    from pmtorch.cli import build_parser as pmtorch_parser
+
+    read = _read_by_the_code()
+    assert {"PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS"} <= read     # the scan works
+    assert read <= set(ENV_VARS), f"undocumented: {sorted(read - set(ENV_VARS))}"
+    helps = {"pmtorch": pmtorch_parser().format_help(), "parity": parity_parser().format_help(),
+             "pmjax": pmjax_parser().format_help()}
+    for name in read:
+        assert any(f"  {name}=" in h for h in helps.values()), name
+    assert "PM_PACK_BUCKETS=1" in helps["pmtorch"] and "PM_MALLOC_TUNE=0" in helps["pmjax"]
+    # the text is wrapped, indented under its name, not lost
+    text = environment_help("PM_PACK_BUCKETS", width=40)
+    assert text.splitlines()[1] == "  PM_PACK_BUCKETS=1"
+    body = " ".join(line.strip() for line in text.splitlines()[2:])
+    assert body == ENV_VARS["PM_PACK_BUCKETS"][1]
+    assert max(len(line) for line in text.splitlines()[2:]) <= 40
