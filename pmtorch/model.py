@@ -150,7 +150,7 @@ class PanguMotion(nn.Module):
         bucketed = pack and bucketed_rows(dev)   # on an NPU: row counts from pack_sizes only
         rows = pack_plan(a_valid)[0] if pack else None
         if rows is not None and rows.numel():   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
-            sel = Rows(rows, B * N, pack_size(rows.numel(), B * N) if bucketed else None)
+            sel = Rows(rows, B * N, bucketed)
             actor = unpack(self.hist_embed(hist.index_select(0, sel.gather)), sel.scatter, B, N)
         else:
             actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)

@@ -84,19 +84,20 @@ def bucketed_rows(device: torch.device) -> bool:
 class Rows:
     """Packed rows of a (B, S) grid of `total` slots: `gather` (rows,) reads the grid (padding
     rows read slot 0), `scatter` (rows,) writes it (padding rows write slot `total`, which
-    `unpack` drops). Without `rows` both are the exact index (T,)."""
+    `unpack` drops). bucketed: the T real rows padded to `pack_size(T, total)`; otherwise both
+    are the exact index (T,)."""
 
-    def __init__(self, index: torch.Tensor, total: int, rows: int | None = None):
-        pad = 0 if rows is None else rows - index.numel()
+    def __init__(self, index: torch.Tensor, total: int, bucketed: bool = False):
+        pad = pack_size(index.numel(), total) - index.numel() if bucketed else 0
         self.gather = torch.cat([index, index.new_zeros(pad)]) if pad else index
         self.scatter = torch.cat([index, index.new_full((pad,), total)]) if pad else index
-        self.total = total
+        self.total, self.bucketed = total, bucketed
 
-    def subset(self, picks: torch.Tensor, rows: int | None = None):
-        """picks (Tq,): positions among the real rows. Returns (picks padded with position 0 to
-        `rows`, to select packed rows; the subset's Rows on the grid)."""
-        pad = 0 if rows is None else rows - picks.numel()
-        sub = Rows(self.gather.index_select(0, picks), self.total, rows)
+    def subset(self, picks: torch.Tensor):
+        """picks (Tq,): positions among the real rows. Returns (picks, padded with position 0
+        as the subset's rows are, to select packed rows; the subset's Rows on the grid)."""
+        sub = Rows(self.gather.index_select(0, picks), self.total, self.bucketed)
+        pad = sub.gather.numel() - picks.numel()
         return (torch.cat([picks, picks.new_zeros(pad)]) if pad else picks), sub
 
 
@@ -278,16 +279,14 @@ def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_
                     taps[f"llm.layers.{j}"] = h
             return _rms(h, stack.norm.weight, cfg.rms_eps)
         index, _ = pack_plan(kv_valid)
-        bucketed = bucketed_rows(x.device)
-        size = (lambda n: pack_size(n, B * S)) if bucketed else (lambda n: None)
-        rows = Rows(index, B * S, size(index.numel()))
+        rows = Rows(index, B * S, bucketed_rows(x.device))
         h = pack(x.float(), rows.gather)                                      # (T, H)
         out, queries = rows, None
         for j, w in enumerate(weights):
             if query_valid is not None and j == len(weights) - 1:
                 picks = (query_valid & kv_valid).reshape(-1).index_select(0, index)
                 picks = picks.nonzero().squeeze(1)                            # (Tq,)
-                queries = rows.subset(picks, size(picks.numel()))
+                queries = rows.subset(picks)
                 out = queries[1]
             h = _packed_layer(h, w, cfg, kv_valid, rows, queries, dtype).float()
             if taps is not None:
