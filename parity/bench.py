@@ -177,7 +177,9 @@ def cpu_notes(info: dict, compute_dtype: str | None) -> list[str]:
         notes.append(f"cpu: {describe(info)} is not the anchors' CPU class (ANCHORS.md: "
                      "Sapphire Rapids, AVX-512 with AMX); train_over_upstream divides by this "
                      "CPU's own torch fp32 matmul, so it compares how near each twin runs to "
-                     "this CPU's matmul with how near upstream ran to that CPU's, not speeds")
+                     "this CPU's matmul with how near upstream ran to that CPU's, not speeds; "
+                     "to read the train goals here, time upstream beside the twins on this CPU "
+                     "(docs/PERFORMANCE.md, \"Upstream measured on this machine\")")
     if compute_dtype == "bfloat16" and info.get("native_bf16") is False:
         notes.append("cpu: no native bfloat16 (neither AVX-512 BF16 nor AMX): torch emulates "
                      "bfloat16 products and XLA converts them, so the bfloat16 goals cannot be "
