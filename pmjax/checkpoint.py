@@ -57,8 +57,16 @@ class Checkpointer:
         """Writes a checkpoint at the trainer's step (to best/ with `metrics` when best)."""
         step = trainer.step_count
         _, rest = _split(trainer.state)
+        tree = rest.to_pure_dict()
+        if jax.process_count() == 1:
+            # One host: the leaves as host arrays. Orbax writes the ~700 leaves of a train
+            # state about twice as fast from NumPy as from jax.Arrays, whose per-array replica
+            # bookkeeping dominates a small model's save (demo: ~2.0 -> ~0.95 s per save). The
+            # files and their restore are the same. Several hosts keep the jax.Arrays, so that
+            # each host writes its own shards.
+            tree = jax.device_get(tree)
         args = ocp.args.Composite(
-            state=ocp.args.StandardSave(rest.to_pure_dict()),
+            state=ocp.args.StandardSave(tree),
             meta=ocp.args.JsonSave(self._meta(trainer, step, epoch, batch_in_epoch, extra)))
         mngr = self.best if best else self.last
         if step in mngr.all_steps():  # e.g. a step checkpoint that is also the epoch end
