@@ -17,6 +17,12 @@ ENV_VARS = {
                                           "installed, so that `import torch` works without "
                                           "Huawei's CANN"),
     "XLA_FLAGS": ("", "passed to XLA as usual (parity check sets fast-compile flags when unset)"),
+    "PMJAX_COMPILE_CACHE": ("=DIR", "the persistent XLA compilation cache folder when "
+                                    "--compile-cache is not given (pmjax/compile_cache.py)"),
+    "JAX_COORDINATOR_ADDRESS": ("=HOST:PORT", "with JAX_NUM_PROCESSES and JAX_PROCESS_ID: "
+                                              "`pmjax train` runs jax.distributed.initialize "
+                                              "and trains data parallel over every host's "
+                                              "devices (pmjax/train.py)"),
 }
 
 

@@ -1,4 +1,4 @@
-"""`pmjax` command line: train | eval | predict | info.
+"""`pmjax`: train, evaluate, predict, inspect and benchmark the JAX twin.
 
     pmjax train   --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--resume]
     pmjax eval    --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
@@ -27,11 +27,16 @@ __all__ = ["main"]
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pmjax", description=__doc__.split("\n\n")[0],
-                                epilog=environment_help("PM_MALLOC_TUNE", "XLA_FLAGS"),
+                                epilog=environment_help("PM_MALLOC_TUNE", "PMJAX_COMPILE_CACHE",
+                                                       "JAX_COORDINATOR_ADDRESS", "XLA_FLAGS"),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
+    helps = {"train": "train (data parallel over every device; JAX_COORDINATOR_ADDRESS for hosts)",
+             "eval": "evaluate a checkpoint on a split (default val): minADE/minFDE/MR/brier",
+             "predict": "predict a split (default test) into an AV2 submission parquet",
+             "info": "parameter counts per top-level module"}
     for name in ("train", "eval", "predict", "info"):
-        s = sub.add_parser(name)
+        s = sub.add_parser(name, help=helps[name])
         s.add_argument("--config", required=True, help="preset name or TOML file")
         s.add_argument("--set", action="append", default=[], metavar="K=V",
                        help="override section.key=value (repeatable)")
@@ -50,7 +55,7 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--ckpt", help="checkpoint folder (default <out>/checkpoints)")
             s.add_argument("--split", default="val" if name == "eval" else "test")
     from pmcore.bench import add_bench_arguments
-    add_bench_arguments(sub.add_parser("bench", help="timings (pmjax.bench)"))
+    add_bench_arguments(sub.add_parser("bench", help="throughput, latency, compile time, LLM block rate (pmjax.bench)"))
     for s in sub.choices.values():
         if s.prog.split()[-1] != "info":
             s.add_argument("--compile-cache", metavar="DIR", default=None,

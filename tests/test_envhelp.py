@@ -7,13 +7,16 @@ from pmcore.envhelp import ENV_VARS, environment_help
 
 ROOT = Path(__file__).resolve().parents[1]
 READ = re.compile(r"""environ(?:\.get\(|\[)\s*["'](PM_[A-Z_]+)["']""")
+# a project variable's name as a string literal anywhere (e.g. `ENV = "PMJAX_COMPILE_CACHE"`)
+NAMED = re.compile(r"""["']((?:PM|PMJAX)_[A-Z_]+)["']""")
 
 
 def _read_by_the_code() -> set[str]:
     names = set()
     for pkg in ("pmcore", "pmjax", "pmtorch", "parity"):
         for path in (ROOT / pkg).rglob("*.py"):
-            names |= set(READ.findall(path.read_text()))
+            text = path.read_text()
+            names |= set(READ.findall(text)) | set(NAMED.findall(text))
     return names
 
 
@@ -30,6 +33,9 @@ def test_every_variable_read_is_in_the_help():
     for name in read:
         assert any(f"  {name}=" in h for h in helps.values()), name
     assert "PM_PACK_BUCKETS=1" in helps["pmtorch"] and "PM_MALLOC_TUNE=0" in helps["pmjax"]
+    assert "PMJAX_COMPILE_CACHE" in read                                  # named through a constant
+    for name in ("PMJAX_COMPILE_CACHE=DIR", "JAX_COORDINATOR_ADDRESS=HOST:PORT"):
+        assert f"  {name}" in helps["pmjax"], name
     # the text is wrapped, indented under its name, not lost
     text = environment_help("PM_PACK_BUCKETS", width=40)
     assert text.splitlines()[1] == "  PM_PACK_BUCKETS=1"
