@@ -38,13 +38,16 @@ class Checkpointer:
 
     def __init__(self, directory: str | Path, keep_best: int = 10, keep_last: int = 2):
         self.directory = Path(directory).expanduser().resolve()
+        # Synchronous: `save` returns once the checkpoint is on disk, which training waited for
+        # anyway (an asynchronous save followed by wait_until_finished took as long, and orbax
+        # then counted that wait against the next save and warned about it).
         self.last = ocp.CheckpointManager(
             self.directory / "last", options=ocp.CheckpointManagerOptions(
-                max_to_keep=keep_last, create=True))
+                max_to_keep=keep_last, create=True, enable_async_checkpointing=False))
         self.best = ocp.CheckpointManager(
             self.directory / "best", options=ocp.CheckpointManagerOptions(
                 max_to_keep=keep_best, best_fn=lambda m: m["minADE6"], best_mode="min",
-                create=True))
+                create=True, enable_async_checkpointing=False))
 
     def _meta(self, trainer, step, epoch, batch_in_epoch, extra):
         model = nnx.merge(trainer.graphdef, trainer.state)[0]
