@@ -55,7 +55,8 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--ckpt", help="checkpoint folder (default <out>/checkpoints)")
             s.add_argument("--split", default="val" if name == "eval" else "test")
     from pmcore.bench import add_bench_arguments
-    add_bench_arguments(sub.add_parser("bench", help="throughput, latency, compile time, LLM block rate (pmjax.bench)"))
+    add_bench_arguments(sub.add_parser(
+        "bench", help="throughput, latency, compile time, LLM block rate (pmjax.bench)"))
     for s in sub.choices.values():
         if s.prog.split()[-1] != "info":
             s.add_argument("--compile-cache", metavar="DIR", default=None,
