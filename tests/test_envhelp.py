@@ -6,8 +6,8 @@ from pathlib import Path
 from pmcore.envhelp import ENV_VARS, environment_help
 
 ROOT = Path(__file__).resolve().parents[1]
-READ = re.compile(r"""environ(?:\.get\(|\[)\s*["'](PM_[A-Z_]+)["']""")
-# a project variable's name as a string literal anywhere (e.g. `ENV = "PMJAX_COMPILE_CACHE"`)
+# a project variable's name as a string literal: read in place (`os.environ.get("PM_...")`) or
+# through a constant (`ENV = "PMJAX_COMPILE_CACHE"`)
 NAMED = re.compile(r"""["']((?:PM|PMJAX)_[A-Z_]+)["']""")
 
 
@@ -15,8 +15,7 @@ def _read_by_the_code() -> set[str]:
     names = set()
     for pkg in ("pmcore", "pmjax", "pmtorch", "parity"):
         for path in (ROOT / pkg).rglob("*.py"):
-            text = path.read_text()
-            names |= set(READ.findall(text)) | set(NAMED.findall(text))
+            names |= set(NAMED.findall(path.read_text()))
     return names
 
 
