@@ -17,6 +17,8 @@ import typing
 from pathlib import Path
 from typing import Any
 
+from .masks import LANE_BN_ROWS
+
 __all__ = [
     "ConfigError", "DataConfig", "ModelConfig", "LLMConfig", "TrainConfig", "EvalConfig",
     "Config", "load_config", "apply_overrides", "config_from_dict", "config_to_dict",
@@ -123,6 +125,12 @@ class ModelConfig:
       ln_eps: LayerNorm epsilon.
       bn_momentum: BatchNorm momentum in the torch convention (new = (1-m) old + m batch).
       bn_eps: BatchNorm epsilon.
+      lane_bn_rows: which lane slots the lane encoder's BatchNorm counts in its training
+        statistics. "upstream" (the presets): every slot below the frame's batch maximum of
+        real lanes, i.e. the real lanes plus the all-zero padding lanes that upstream's
+        per-frame collate adds, whatever `data.lane_bucket` pads beyond that; the train step
+        then equals upstream's on any batch. "real": the real lanes only, so that the
+        statistics do not depend on which scenes share a batch (not upstream's model).
       pack_encoders: pmtorch encodes only the rows that differ (docs/PERFORMANCE.md, item 18):
         the agent encoder runs on the valid agents only, as upstream does (padded agents get
         zero features either way), and the lane encoder on the lanes with any non-zero input
@@ -163,9 +171,13 @@ class ModelConfig:
     ln_eps: float = 1e-5
     bn_momentum: float = 0.1
     bn_eps: float = 1e-5
+    lane_bn_rows: str = "upstream"
     pack_encoders: bool = True
 
     def __post_init__(self):
+        if self.lane_bn_rows not in LANE_BN_ROWS:
+            raise ConfigError(f"model.lane_bn_rows must be one of {list(LANE_BN_ROWS)}, got "
+                              f"{self.lane_bn_rows!r}")
         if self.agent_attention not in ("neighborhood", "full"):
             raise ConfigError(
                 f"model.agent_attention must be 'neighborhood' or 'full', got {self.agent_attention!r}")

@@ -40,9 +40,9 @@ class PointMlp(nnx.Module):
         self.norm = BatchNorm(hidden, cfg.bn_momentum, cfg.bn_eps)
         self.fc2 = linear(hidden, d_out, init="torch", rngs=rngs)
 
-    def __call__(self, x, train: bool = False, shared=None):
-        """x (d_in, n, P), channel-major -> (d_out, n, P); BatchNorm statistics over all n*P
-        points.
+    def __call__(self, x, train: bool = False, shared=None, weight=None):
+        """x (d_in, n, P), channel-major -> (d_out, n, P). BatchNorm statistics over the n*P
+        points, lane i counted weight[i] times (weight (n,); default every lane once).
 
         shared (d_s, n): per-lane features that upstream broadcasts over P and concatenates
         before x; fc1's kernel rows are split so that `W[:d_s]^T @ shared` is computed once per
@@ -57,7 +57,8 @@ class PointMlp(nnx.Module):
             d_s = shared.shape[0]
             per_lane = _mm_t(w[:d_s], shared) + b[:, None]                      # (hidden, n)
             h = (_mm_t(w[d_s:], rows).reshape(-1, n, p) + per_lane[:, :, None]).reshape(-1, n * p)
-        h = jax.nn.relu(self.norm(h, train=train, axis=0))
+        w = None if weight is None else jnp.repeat(weight, p)                 # (R,) per point
+        h = jax.nn.relu(self.norm(h, train=train, axis=0, weight=w))
         y = _mm_t(self.fc2.kernel[...], h) + self.fc2.bias[...][:, None]         # (d_out, R)
         return y.reshape(-1, n, p)
 
@@ -69,10 +70,12 @@ class LaneEncoder(nnx.Module):
         self.first_conv = PointMlp(cfg.lane_in_chans, 128, 256, cfg, rngs=rngs)
         self.second_conv = PointMlp(512, 256, cfg.embed_dim, cfg, rngs=rngs)
 
-    def __call__(self, x, train: bool = False):
+    def __call__(self, x, train: bool = False, weight=None):
+        """x (n, P, C_in) -> (n, D). weight (n,): lane i counts weight[i] times in the
+        BatchNorm statistics in training (pmcore.masks.lane_bn_mask; default: every lane)."""
         x = jnp.transpose(x, (2, 0, 1))                                  # (C_in, n, P)
-        h = self.first_conv(x, train=train)                              # (256, n, P)
+        h = self.first_conv(x, train=train, weight=weight)               # (256, n, P)
         g = jnp.max(h, axis=2)                                           # (256, n)
         # upstream: second_conv(concat([broadcast(g), h], -1)), g's rows of fc1 once per lane
-        h = self.second_conv(h, train=train, shared=g)                   # (D, n, P)
+        h = self.second_conv(h, train=train, shared=g, weight=weight)    # (D, n, P)
         return jnp.max(h, axis=2).T                                      # (n, D)

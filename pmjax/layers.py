@@ -291,17 +291,31 @@ class BatchNorm(nnx.Module):
         self.momentum = momentum
         self.eps = eps
 
-    def __call__(self, x, train: bool = False, axis: int = -1):
-        """x (..., C) -> (..., C); with axis=0, x (C, ...) -> (C, ...)."""
+    def __call__(self, x, train: bool = False, axis: int = -1, weight=None):
+        """x (..., C) -> (..., C); with axis=0, x (C, ...) -> (C, ...).
+
+        weight (training only): x's shape without the channel axis, or broadcastable to it;
+        row i counts weight[i] times in the batch statistics (0 leaves it out). Without it
+        every row counts once.
+        """
         axis = axis % x.ndim
         axes = tuple(a for a in range(x.ndim) if a != axis)
         shape = tuple(-1 if a == axis else 1 for a in range(x.ndim))     # per-channel broadcast
         if train:
-            n = math.prod(x.shape[a] for a in axes)
-            mean = jnp.mean(x, axis=axes)
-            var = jnp.mean(jnp.square(x - mean.reshape(shape)), axis=axes)
+            if weight is None:
+                n = math.prod(x.shape[a] for a in axes)
+                mean = jnp.mean(x, axis=axes)
+                var = jnp.mean(jnp.square(x - mean.reshape(shape)), axis=axes)
+                unbiased = var * (n / max(n - 1, 1))
+            else:
+                w = jnp.expand_dims(jnp.asarray(weight, x.dtype), axis)       # channel axis of 1
+                w = jnp.broadcast_to(w, tuple(1 if a == axis else x.shape[a] for a in range(x.ndim)))
+                n = jnp.sum(w)
+                safe = jnp.maximum(n, 1)                                     # no counted row: 0, not NaN
+                mean = jnp.sum(x * w, axis=axes) / safe
+                var = jnp.sum(jnp.square(x - mean.reshape(shape)) * w, axis=axes) / safe
+                unbiased = var * (n / jnp.maximum(n - 1, 1))
             m = self.momentum
-            unbiased = var * (n / max(n - 1, 1))
             self.mean[...] = (1 - m) * self.mean[...] + m * jax.lax.stop_gradient(mean)
             self.var[...] = (1 - m) * self.var[...] + m * jax.lax.stop_gradient(unbiased)
         else:
@@ -333,7 +347,7 @@ class Attention(nnx.Module):
 
     `attn(x, kv=None, kv_valid=None, mask=None)`: x (B, Lq, D), kv (B, Lk, D) (default x),
     kv_valid (B, Lk) True = real key, mask (Lq, Lk) or (B, Lq, Lk) True = may attend.
-    A query row with no allowed key yields zeros. Softmax in float32.
+    A query row with no allowed key yields zeros. Softmax in float32 (float64 inputs: float64).
     qkv_init / out_init: `linear` init names (biases start at zero either way).
     """
 
@@ -367,7 +381,8 @@ class Attention(nnx.Module):
         if rep > 1:
             k = jnp.repeat(k, rep, axis=2)                                     # (B, Lk, H, Dh)
             v = jnp.repeat(v, rep, axis=2)
-        s = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(jnp.float32) * self.head_dim ** -0.5
+        acc = jnp.promote_types(q.dtype, jnp.float32)                       # float32 or wider
+        s = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(acc) * self.head_dim ** -0.5
         allowed = jnp.ones((B, 1, Lq, Lk), bool)
         if kv_valid is not None:
             allowed = allowed & kv_valid[:, None, None, :]

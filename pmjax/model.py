@@ -15,6 +15,7 @@ from flax import nnx
 
 from pmcore.config import Config
 from pmcore.llm_weights import resolve_llm_weights
+from pmcore.masks import lane_bn_mask
 from pmjax.agent_encoder import AgentEncoder
 from pmjax.decoder import DensePredictor, MultimodalDecoder, PredictionHead
 from pmjax.lane_encoder import LaneEncoder
@@ -71,6 +72,7 @@ class PanguMotion(nnx.Module):
             self.traj_interact = self.traj_embed = self.stream_loc = None
         self.future_steps, self.num_modes, self.embed_dim = F, K, D
         self.step_seconds = cfg.data.step_seconds
+        self.lane_bn_rows = m.lane_bn_rows
         self.llm_identity = ""
 
     # ------------------------------------------------------------------ tokens
@@ -85,7 +87,9 @@ class PanguMotion(nnx.Module):
         pts = jnp.where(f["lane_valid"][..., None], f["lane_positions"], 0.0)
         pts = pts - f["lane_centers"][:, :, None]
         lane_in = jnp.concatenate([pts, f["lane_valid"][..., None].astype(jnp.float32)], -1)
-        lanes = self.lane_embed(lane_in.reshape(B * M, P, -1), train=train).reshape(B, M, D)
+        counted = lane_bn_mask(f["lane_key_valid"], self.lane_bn_rows).reshape(B * M)  # (B*M,)
+        lanes = self.lane_embed(lane_in.reshape(B * M, P, -1), train=train,
+                                weight=counted).reshape(B, M, D)
         if taps is not None:
             taps["hist_embed"], taps["lane_embed"] = a, lanes
         onehot = jax.nn.one_hot(f["x_type"], self.actor_type_embed.shape[0], dtype=a.dtype)
@@ -105,7 +109,7 @@ class PanguMotion(nnx.Module):
     @staticmethod
     def _memory_pose(f, memory):
         if memory is None:
-            return jnp.zeros((f["theta"].shape[0], 4), jnp.float32)
+            return jnp.zeros((f["theta"].shape[0], 4), f["theta"].dtype)
         return jnp.concatenate([
             (f["timestamp"] - memory["timestamp"])[:, None],
             wrap_angle(f["theta"] - memory["theta"])[:, None],
@@ -129,7 +133,7 @@ class PanguMotion(nnx.Module):
         x = self._tokens(f, train, k_hist, t)
         key_valid = jnp.concatenate([f["x_key_valid"], f["lane_key_valid"]], 1)        # (B, S)
         type_mask = jnp.concatenate([jnp.ones((B, N), bool), jnp.zeros((B, M), bool)], 1)
-        zero_pose = jnp.zeros((B, 4), jnp.float32)
+        zero_pose = jnp.zeros((B, 4), f["theta"].dtype)
         mem_pose = self._memory_pose(f, memory)
 
         if self.scene_interact is not None:
@@ -194,7 +198,8 @@ class PanguMotion(nnx.Module):
     def _trajectory_stream(self, f, memory, x_mode, y_hat, rot, mem_pose, zero_pose, key):
         """B.8: refine x_mode against the previous frame's modes, add a y_hat correction."""
         B, K, F, _ = y_hat.shape
-        idx = ((f["timestamp"] - memory["timestamp"]) / jnp.float32(self.step_seconds))
+        step = jnp.asarray(self.step_seconds, f["timestamp"].dtype)   # as pmtorch: the input's dtype
+        idx = ((f["timestamp"] - memory["timestamp"]) / step)
         idx = jnp.clip(idx.astype(jnp.int32) - 1, 0, F - 1)                            # (B,)
         glo = memory["glo_y_hat"]                                                        # (B, K, F, 2)
         pick = jax.nn.one_hot(idx, F, dtype=glo.dtype)                                # (B, F)

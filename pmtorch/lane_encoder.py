@@ -1,7 +1,8 @@
 """Lane encoder: a PointNet over the P centreline points (UPSTREAM_SPEC B.3).
 
 Input (n, P, C_in) with channels [x - cx, y - cy, valid]; output (n, D). n = B*M lane rows,
-padded lanes included (they count toward the BatchNorm statistics, as upstream).
+padded lanes included; which of them count toward the BatchNorm statistics is the caller's
+`mult` (pmcore.masks.lane_bn_mask: upstream's rows by default).
 """
 
 from __future__ import annotations

@@ -180,8 +180,9 @@ class BatchNorm(nn.BatchNorm1d):
 
     def forward(self, x: torch.Tensor, mult: torch.Tensor | None = None) -> torch.Tensor:
         """x (n, C). mult (n,), training only: row i stands for mult[i] identical rows in the
-        statistics (the lane encoder passes one all-zero lane for every all-zero lane of the
-        batch, `pmtorch.model`); the same mean and variance as the rows repeated."""
+        statistics (0 leaves it out; the lane encoder passes the rows pmcore.masks.lane_bn_mask
+        counts, and one all-zero lane for every counted all-zero lane, `pmtorch.model`); the
+        same mean and variance as the rows repeated."""
         import torch.distributed as dist
 
         sync = self.sync and self.training and dist.is_available() and dist.is_initialized()
@@ -207,14 +208,15 @@ class BatchNorm(nn.BatchNorm1d):
             n, s = w.sum(0, keepdim=True), w @ x                              # GEMV: one pass
         stats = reduce(torch.cat([s, n]))                                    # (C + 1,)
         count = stats[-1].detach()
-        mean = stats[:-1] / count                                            # (C,)
+        safe = count.clamp_min(1)                                            # no counted row: 0, not NaN
+        mean = stats[:-1] / safe                                             # (C,)
         d = x - mean
         d2 = (d * d).sum(0) if mult is None else w @ (d * d)
-        var = reduce(d2) / count                                             # biased, (C,)
+        var = reduce(d2) / safe                                              # biased, (C,)
         with torch.no_grad():
             m = self.momentum
             self.running_mean.mul_(1 - m).add_(m * mean.detach())
-            self.running_var.mul_(1 - m).add_(m * var.detach() * count / (count - 1))
+            self.running_var.mul_(1 - m).add_(m * var.detach() * count / (count - 1).clamp_min(1))
             self.num_batches_tracked.add_(1)
         return torch.addcmul(self.bias, d, self.weight * torch.rsqrt(var + self.eps))
 

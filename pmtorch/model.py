@@ -16,6 +16,7 @@ from torch import nn
 from pmcore.batching import pack_size
 from pmcore.config import Config
 from pmcore.llm_weights import resolve_llm_weights
+from pmcore.masks import lane_bn_mask
 
 from .agent_encoder import AgentEncoder
 from .decoder import DensePredictor, MultimodalDecoder, PredictionHead
@@ -101,23 +102,25 @@ class PanguMotion(nn.Module):
     def frozen_parameters(self):
         return [p for p in self.parameters() if not p.requires_grad]
 
-    def _lanes(self, lane_in: torch.Tensor, bucketed: bool = False) -> torch.Tensor:
+    def _lanes(self, lane_in: torch.Tensor, counted: torch.Tensor,
+               bucketed: bool = False) -> torch.Tensor:
         """The lane encoder on (n, P, C) rows -> (n, D), all-zero rows (padded lanes) encoded
-        once: one zero row with multiplicity z (their count) in the BatchNorm statistics, its
-        output copied to each of them. Every point of an all-zero lane is the same, so these
-        are the statistics and outputs of encoding all n rows. bucketed: the R + 1 rows padded
-        to `pack_size(R + 1, n)` with zero rows of multiplicity 0 (outputs dropped)."""
+        once: one zero row standing, in the BatchNorm statistics, for every counted all-zero
+        row (`counted` (n,), pmcore.masks.lane_bn_mask), its output copied to each of them.
+        Every point of an all-zero lane is the same, so these are the statistics and outputs
+        of encoding all n rows with those counts. bucketed: the R + 1 rows padded to
+        `pack_size(R + 1, n)` with zero rows of multiplicity 0 (outputs dropped)."""
         n, P, C = lane_in.shape
-        rows = lane_in.ne(0).flatten(1).any(1).nonzero().squeeze(1)               # (R,)
+        nonzero = lane_in.ne(0).flatten(1).any(1)                                 # (n,)
+        rows = nonzero.nonzero().squeeze(1)                                       # (R,)
         R = rows.numel()
-        z = n - R
-        if z == 0 or R == 0:
-            return self.lane_embed(lane_in)
+        w = counted.to(lane_in.dtype)                                             # (n,)
+        if R == n or R == 0:
+            return self.lane_embed(lane_in, mult=w)
         extra = pack_size(R + 1, n) - R if bucketed else 1                      # zero rows
         x = torch.cat([lane_in.index_select(0, rows), lane_in.new_zeros(extra, P, C)])
-        mult = torch.ones(R + extra, device=x.device, dtype=x.dtype)
-        mult[R] = z
-        mult[R + 1:] = 0
+        mult = torch.cat([w.index_select(0, rows), (w * ~nonzero).sum(0, keepdim=True),
+                          w.new_zeros(extra - 1)])                                # (R + extra,)
         y = self.lane_embed(x, mult=mult)                                       # (R + extra, D)
         return y[R:R + 1].repeat(n, 1).index_copy(0, rows, y[:R])
 
@@ -156,12 +159,14 @@ class PanguMotion(nn.Module):
             actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
         tap("hist_embed", actor)
 
-        # Lanes (B, M, P, 3) -> (B*M, P, 3) -> (B, M, D); padded lanes are encoded too (they
-        # count toward the BatchNorm statistics, UPSTREAM_SPEC B.3).
+        # Lanes (B, M, P, 3) -> (B*M, P, 3) -> (B, M, D); the padded lanes upstream's collate
+        # makes count toward the BatchNorm statistics (UPSTREAM_SPEC B.3, model.lane_bn_rows).
         l_valid = f["lane_valid"].to(dt)[..., None]
         lane_in = torch.cat([f["lane_positions"] * l_valid - f["lane_centers"][:, :, None],
                              l_valid], dim=-1).reshape(B * M, P, -1)
-        lane = self._lanes(lane_in, bucketed) if pack else self.lane_embed(lane_in)
+        counted = lane_bn_mask(f["lane_key_valid"], cfg.model.lane_bn_rows).reshape(B * M)
+        lane = self._lanes(lane_in, counted, bucketed) if pack else \
+            self.lane_embed(lane_in, mult=counted.to(dt))
         lane = lane.view(B, M, -1)
         tap("lane_embed", lane)
 
