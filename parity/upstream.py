@@ -18,7 +18,7 @@ from pathlib import Path
 from parity.sources import SourceError
 
 __all__ = ["UpstreamError", "RULES", "map_key", "map_state_dict", "read_upstream",
-           "load_into_torch", "convert_checkpoint"]
+           "load_into_torch", "convert_checkpoint", "frames_from_upstream", "UPSTREAM_INPUTS"]
 
 
 class UpstreamError(SourceError):
@@ -177,3 +177,40 @@ def convert_checkpoint(ckpt, dst, config: str, overrides=(), framework: str = "t
     from parity import twins
 
     return twins.save_jax_checkpoint(model, dst, meta)
+
+
+# Upstream's batch keys (Av2Dataset + collate_fn, one dict per frame) -> ours
+# (pmcore.contract.BATCH_FIELDS); x_type is upstream's x_attr[..., 2].
+UPSTREAM_INPUTS = {
+    "x_positions": "x_positions", "x_positions_diff": "x_positions_diff",
+    "x_velocity_diff": "x_velocity_diff", "x_angles": "x_angles", "x_valid": "x_valid_mask",
+    "x_key_valid": "x_key_valid_mask", "x_centers": "x_centers",
+    "lane_positions": "lane_positions", "lane_centers": "lane_centers",
+    "lane_angles": "lane_angles", "lane_valid": "lane_valid_mask",
+    "lane_key_valid": "lane_key_valid_mask", "origin": "origin", "theta": "theta",
+    "timestamp": "timestamp", "target": "target", "target_valid": "target_mask",
+}
+
+
+def frames_from_upstream(arrays: dict) -> list[dict]:
+    """Upstream's batches, keyed `f<frame>.<upstream key>` (each frame padded to its own batch
+    maximum, as upstream pads), as our per-frame dicts in frame order (targets only where
+    upstream has them). A missing key is named."""
+    import numpy as np
+
+    frames = sorted({int(k.split(".", 1)[0][1:]) for k in arrays
+                     if re.match(r"^f\d+\.", k)})
+    if not frames:
+        raise UpstreamError("no 'f<frame>.<key>' arrays: not an upstream batch")
+    out = []
+    for g in frames:
+        def get(key, g=g):
+            k = f"f{g}.{key}"
+            if k not in arrays:
+                raise UpstreamError(f"upstream batch: frame {g} has no {key!r}")
+            return arrays[k]
+        f = {ours: get(theirs) for ours, theirs in UPSTREAM_INPUTS.items()
+             if not (ours.startswith("target") and f"f{g}.{theirs}" not in arrays)}
+        f["x_type"] = np.asarray(get("x_attr")[..., 2], np.int32)
+        out.append(f)
+    return out

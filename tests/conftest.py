@@ -26,7 +26,8 @@ HEAVY = os.environ.get("PM_FULL") == "1" or os.environ.get("PM_PARITY_FULL") == 
 
 # Modules of more than ~20 s on 2 CPUs (`--durations=0`, summed per module), longest first:
 # scheduled before the rest, so that no long module starts last on a parallel run.
-SLOW_MODULES = ("test_parity_check.py", "test_jax_sharded.py", "test_jax_train.py",
+SLOW_MODULES = ("test_parity_check.py", "test_upstream_reference.py", "test_jax_sharded.py",
+                "test_jax_train.py",
                 "test_bench.py", "test_jax_model.py", "test_torch_train.py",
                 "test_parity_presets.py", "test_bf16_metrics.py", "test_torch_cli.py",
                 "test_parity_upstream.py")
