@@ -33,8 +33,12 @@ def _layers(text: str) -> list[int]:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="parity", description=__doc__.split("\n")[0],
                                  epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK",
-                                                         "PM_PACK_BUCKETS", "XLA_FLAGS"),
+                                                         "PM_PACK_BUCKETS", "XLA_FLAGS",
+                                                         "PM_DEBUG"),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    from pmcore.errors import add_debug_flag
+
+    add_debug_flag(ap)
     sub = ap.add_subparsers(dest="cmd", required=True)
     conv = sub.add_parser("convert", help="convert weights").add_subparsers(dest="what", required=True)
     for kind, default in (("pangu", "25"), ("llama", "31")):
@@ -121,26 +125,25 @@ def _convert(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
+    from pmcore.errors import cli_main
+
+    return cli_main("parity", _main, argv)
+
+
+def _main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    from parity.sources import SourceError
-    from pmcore.config import ConfigError
-    from pmcore.llm_weights import LLMWeightsError
+    if args.cmd == "convert":
+        return _convert(args)
+    if args.cmd == "bench":
+        from parity.bench import main_bench
 
-    try:
-        if args.cmd == "convert":
-            return _convert(args)
-        if args.cmd == "bench":
-            from parity.bench import main_bench
+        return main_bench(args)
+    from parity import check
+    from pmjax.host import tune_host
 
-            return main_bench(args)
-        from parity import check
-        from pmjax.host import tune_host
-
-        tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
-        return check.main_check(args)
-    except (SourceError, ConfigError, LLMWeightsError, ValueError) as e:
-        print(f"parity: error: {e}", file=sys.stderr)
-        return 2
+    tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
+    return check.main_check(args)
 
 
 if __name__ == "__main__":

@@ -27,6 +27,8 @@ import dataclasses
 
 import numpy as np
 
+from pmcore.errors import UserError
+
 __all__ = ["NamingError", "TABLE", "Entry", "layer_type", "torch_key_to_jax_path",
            "jax_path_to_torch_key", "key_table", "torch_to_jax", "jax_to_torch", "TORCH_ONLY"]
 
@@ -46,7 +48,7 @@ TABLE: dict[str, dict[str, tuple[str | None, str]]] = {
 }
 
 
-class NamingError(ValueError):
+class NamingError(UserError, ValueError):
     """A key, path, shape or dtype that the table cannot map."""
 
 

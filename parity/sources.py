@@ -12,10 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
+from pmcore.errors import UserError
+
 __all__ = ["SourceError", "SafetensorsReader", "TorchReader", "open_hf_dir"]
 
 
-class SourceError(ValueError):
+class SourceError(UserError, ValueError):
     """A source checkpoint that cannot be read as asked (missing file, key, bad index)."""
 
 
@@ -33,12 +35,17 @@ class SafetensorsReader:
             if not path.is_file():
                 raise SourceError(f"{where}: {key} is mapped to {path.name}, which does not exist")
         for path in sorted(set(files.values())):
-            with safe_open(str(path), framework="pt") as f:
-                for k in f.keys():
-                    sl = f.get_slice(k)
-                    if files.get(k, path) == path:
-                        self._file_of[k] = path
-                        self._header[k] = (tuple(sl.get_shape()), sl.get_dtype())
+            try:
+                with safe_open(str(path), framework="pt") as f:
+                    for k in f.keys():
+                        sl = f.get_slice(k)
+                        if files.get(k, path) == path:
+                            self._file_of[k] = path
+                            self._header[k] = (tuple(sl.get_shape()), sl.get_dtype())
+            except Exception as e:  # safetensors raises its own error types
+                raise SourceError(f"{path}: not a readable safetensors file, truncated or "
+                                  f"damaged ({type(e).__name__}: {e}); download it again"
+                                  ) from None
         named = {k for k in files if k != "*"}
         absent = sorted(k for k in named if k not in self._header)
         if absent:
@@ -72,8 +79,12 @@ class SafetensorsReader:
 
         path = self._file_of[key]
         self.files_read.add(path)
-        with safe_open(str(path), framework="pt") as f:
-            return f.get_tensor(key).float().numpy()
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                return f.get_tensor(key).float().numpy()
+        except Exception as e:  # safetensors raises its own error types
+            raise SourceError(f"{path}: cannot read tensor {key}, the file is truncated or "
+                              f"damaged ({type(e).__name__}: {e}); download it again") from None
 
 
 class TorchReader:
@@ -88,9 +99,14 @@ class TorchReader:
         self.files_read: set[Path] = set()
         for path in files:
             try:
-                sd = torch.load(str(path), map_location="cpu", weights_only=True, mmap=True)
-            except RuntimeError:  # legacy (non-zip) format cannot be memory-mapped
-                sd = torch.load(str(path), map_location="cpu", weights_only=True)
+                try:
+                    sd = torch.load(str(path), map_location="cpu", weights_only=True, mmap=True)
+                except RuntimeError:  # legacy (non-zip) format cannot be memory-mapped
+                    sd = torch.load(str(path), map_location="cpu", weights_only=True)
+            except Exception as e:  # noqa: BLE001 - a truncated or foreign file
+                raise SourceError(f"{path}: not a readable torch state dict, truncated or "
+                                  f"damaged ({type(e).__name__}: {str(e).splitlines()[0]})"
+                                  ) from None
             if not isinstance(sd, dict):
                 raise SourceError(f"{path}: expected a state dict, got {type(sd).__name__}")
             for k, v in sd.items():

@@ -4,7 +4,9 @@
     pmcore preprocess --raw DIR --out DIR [--workers N] [--config FILE] [--split SPLIT]
     pmcore bench preprocess [--raw DIR] [--synthetic N] [--json FILE]
 
-New subcommands: add a `_add_<name>(sub)` parser builder and a handler to COMMANDS.
+New subcommands: add a `_add_<name>(sub)` parser builder and a handler to COMMANDS. Errors
+are one line on stderr with exit status 2 (pmcore.errors; --debug or PM_DEBUG=1 for the
+traceback).
 """
 
 from __future__ import annotations
@@ -13,6 +15,9 @@ import argparse
 import json
 import sys
 from pathlib import Path
+
+from pmcore.envhelp import environment_help
+from pmcore.errors import DataError, add_debug_flag, cli_main, positive_int
 
 __all__ = ["main", "build_parser", "COMMANDS"]
 
@@ -37,8 +42,7 @@ def _preprocess(args) -> int:
     from pmcore.preprocess import preprocess
 
     if not Path(args.raw).is_dir():
-        print(f"pmcore preprocess: error: raw directory {args.raw} does not exist", file=sys.stderr)
-        return 2
+        raise DataError(f"--raw {args.raw}: no such directory (the unpacked AV2 tree)")
     cfg = _data_config(args.config, args.set)
     s = preprocess(args.raw, args.out, workers=args.workers, cfg=cfg,
                    progress=not args.quiet, split=args.split)
@@ -49,9 +53,12 @@ def _preprocess(args) -> int:
     for f in s.failed:
         print(f"  FAILED {f['id']}: {f['reason']}")
     if s.total == 0:
-        print(f"no scenario_*.parquet files found under {args.raw}", file=sys.stderr)
-        return 2
-    return 2 if not (s.done or s.skipped) else 0
+        raise DataError(f"--raw {args.raw}: no scenario_*.parquet files under it (the AV2 "
+                        "layout is <raw>/<split>/<id>/scenario_<id>.parquet)")
+    if not (s.done or s.skipped):
+        raise DataError(f"--raw {args.raw}: every one of the {len(s.failed)} scenarios failed "
+                        "(reasons above)")
+    return 0
 
 
 def _bench(args) -> int:
@@ -72,15 +79,17 @@ COMMANDS = {"synth": _synth, "preprocess": _preprocess, "bench": _bench}
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="pmcore", description=__doc__.split("\n")[0],
-                                 epilog=__doc__.split("\n\n")[1],
+                                 epilog=__doc__.split("\n\n")[1] + "\n\n"
+                                 + environment_help("PM_DEBUG"),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_debug_flag(ap)
     sub = ap.add_subparsers(dest="cmd", required=True)
 
     p = sub.add_parser("synth", help="write synthetic AV2 scenarios (parquet + map JSON)",
                        description="Writes <out>/<split>/<id>/scenario_<id>.parquet and "
                                    "log_map_archive_<id>.json, deterministic in --seed.")
     p.add_argument("--out", type=Path, required=True, help="root directory of the raw tree")
-    p.add_argument("--scenes", type=int, required=True, help="number of scenarios")
+    p.add_argument("--scenes", type=positive_int, required=True, help="number of scenarios")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--split", choices=("train", "val", "test"), default="train",
                    help="split folder; test writes the 50 observed steps only (default train)")
@@ -92,7 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
                                    "(also with failures), 2 when nothing could be processed.")
     p.add_argument("--raw", type=Path, required=True, help="raw AV2 directory")
     p.add_argument("--out", type=Path, required=True, help="output directory")
-    p.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
+    p.add_argument("--workers", type=positive_int, default=1,
+                   help="worker processes (default 1)")
     p.add_argument("--config", default=None,
                    help="preset name or TOML file whose [data] section is used "
                         "(default: DataConfig defaults)")
@@ -119,12 +129,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
+    return cli_main("pmcore", _main, argv)
+
+
+def _main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    try:
-        return COMMANDS[args.cmd](args)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"pmcore {args.cmd}: error: {e}", file=sys.stderr)
-        return 1
+    return COMMANDS[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -12,11 +12,13 @@ Overrides: `--set section.key=value`, where value is a TOML literal (`3`, `1e-4`
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from pathlib import Path
 from typing import Any
 
+from .errors import UserError
 from .masks import LANE_BN_ROWS
 
 __all__ = [
@@ -28,8 +30,33 @@ __all__ = [
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
 
 
-class ConfigError(ValueError):
-    """A preset or override that does not fit the schema."""
+class ConfigError(UserError, ValueError):
+    """A preset or override that does not fit the schema; `key` names the field when known."""
+
+    def __init__(self, message: str, key: str | None = None):
+        super().__init__(message)
+        self.key = key
+
+
+def _finite(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _require(section: str, obj, rule: str, *names: str) -> None:
+    """Checks fields of a config section: rule "positive" (> 0), "nonnegative" (>= 0),
+    "unit" (in [0, 1]) or "dropout" (in [0, 1)); every number finite, tuples entry-wise."""
+    tests = {"positive": (lambda v: v > 0, "> 0"), "nonnegative": (lambda v: v >= 0, ">= 0"),
+             "unit": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+             "dropout": (lambda v: 0 <= v < 1, "in [0, 1)")}
+    ok, text = tests[rule]
+    for name in names:
+        value = getattr(obj, name)
+        for v in (value if isinstance(value, tuple) else (value,)):
+            if not (_finite(v) and ok(v)):
+                raise ConfigError(f"{section}.{name} must be {text}"
+                                  f"{'' if _finite(v) else ' and finite'}, got "
+                                  f"{list(value) if isinstance(value, tuple) else value!r}",
+                                  key=name)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,7 +99,7 @@ class DataConfig:
 
     def __post_init__(self):
         if not self.split_points:
-            raise ConfigError("data.split_points must not be empty")
+            raise ConfigError("data.split_points must not be empty", key="split_points")
         if list(self.split_points) != sorted(self.split_points):
             raise ConfigError(f"data.split_points must be increasing, got {list(self.split_points)}")
         if self.split_points[-1] != self.observed_steps:
@@ -85,9 +112,11 @@ class DataConfig:
                 f"{self.split_points[0]}")
         if self.split_points[-1] + self.future_steps > self.total_steps:
             raise ConfigError("data.split_points[-1] + data.future_steps exceeds data.total_steps")
-        for name in ("agent_bucket", "lane_bucket", "batch_size", "lane_points", "history_steps"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"data.{name} must be >= 1")
+        _require("data", self, "positive", "agent_bucket", "lane_bucket", "batch_size",
+                 "lane_points", "history_steps", "future_steps", "split_points",
+                 "observed_steps", "total_steps", "step_seconds", "agent_radius", "lane_box",
+                 "outlier_distance", "prefetch")
+        _require("data", self, "nonnegative", "num_workers")
 
     @property
     def num_frames(self) -> int:
@@ -175,6 +204,14 @@ class ModelConfig:
     pack_encoders: bool = True
 
     def __post_init__(self):
+        _require("model", self, "positive", "embed_dim", "num_heads", "mlp_ratio", "num_modes",
+                 "agent_dims", "agent_depths", "agent_heads", "agent_kernels",
+                 "agent_mlp_ratio", "agent_in_chans", "lane_in_chans", "num_actor_types",
+                 "pose_frequencies", "pose_dim", "ln_eps", "bn_eps")
+        _require("model", self, "nonnegative", "encoder_depth", "interaction_blocks")
+        _require("model", self, "dropout", "drop_path", "dropout", "attn_dropout",
+                 "agent_drop_path")
+        _require("model", self, "unit", "bn_momentum")
         if self.lane_bn_rows not in LANE_BN_ROWS:
             raise ConfigError(f"model.lane_bn_rows must be one of {list(LANE_BN_ROWS)}, got "
                               f"{self.lane_bn_rows!r}")
@@ -228,6 +265,8 @@ class LLMConfig:
     pack_tokens: bool = False
 
     def __post_init__(self):
+        _require("llm", self, "positive", "hidden_size", "intermediate_size", "num_heads",
+                 "num_kv_heads", "head_dim", "rms_eps", "num_source_layers")
         if self.kind not in ("none", "pangu", "llama"):
             raise ConfigError(f"llm.kind must be 'none', 'pangu' or 'llama', got {self.kind!r}")
         if self.compute_dtype not in ("float32", "bfloat16"):
@@ -290,9 +329,17 @@ class TrainConfig:
 
     def __post_init__(self):
         if self.epochs < 1:
-            raise ConfigError("train.epochs must be >= 1")
+            raise ConfigError(f"train.epochs must be >= 1, got {self.epochs}", key="epochs")
         if len(self.betas) != 2:
-            raise ConfigError("train.betas must have two entries")
+            raise ConfigError("train.betas must have two entries", key="betas")
+        _require("train", self, "positive", "lr", "eps", "grad_clip")
+        _require("train", self, "nonnegative", "min_lr", "weight_decay",
+                 "max_steps", "ckpt_every_steps", "keep_best", "log_every", "eval_every_epochs")
+        _require("train", self, "unit", "warmup_ratio")
+        _require("train", self, "dropout", "betas")
+        if self.min_lr > self.lr:
+            raise ConfigError(f"train.min_lr={self.min_lr} exceeds train.lr={self.lr}",
+                              key="min_lr")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -310,6 +357,10 @@ class EvalConfig:
     miss_threshold: float = 2.0
     top_k: tuple[int, ...] = (1, 6)
     plot_scenes: int = 4
+
+    def __post_init__(self):
+        _require("eval", self, "positive", "batch_size", "miss_threshold", "top_k")
+        _require("eval", self, "nonnegative", "plot_scenes")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -363,21 +414,30 @@ def _check_value(where: str, key: str, tp: Any, value: Any) -> Any:
     raise TypeError(f"unsupported config type {tp}")
 
 
-def _section(where: str, cls, values: dict[str, Any]):
+def _section(where: str, cls, values: dict[str, Any], name: str = "",
+             sources: dict[str, str] | None = None):
+    """A section dataclass from `values`; an error names the `--set` (in `sources`, by key)
+    that gave the offending value, else `where`."""
+    sources = sources or {}
     hints = typing.get_type_hints(cls)
     valid = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(values) - set(valid))
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; valid keys: {valid}")
-    checked = {k: _check_value(where, k, hints[k], v) for k, v in values.items()}
+    prefix = f"{name}." if name else ""
+    checked = {k: _check_value(sources.get(k, where), prefix + k, hints[k], v)
+               for k, v in values.items()}
     try:
         return cls(**checked)
     except ConfigError as e:
-        raise ConfigError(f"{where}: {e}") from None
+        raise ConfigError(f"{sources.get(e.key, where)}: {e}", key=e.key) from None
 
 
-def config_from_dict(raw: dict[str, Any], where: str = "<config>") -> Config:
-    """Builds a Config from a nested dict, rejecting unknown sections and keys."""
+def config_from_dict(raw: dict[str, Any], where: str = "<config>",
+                     overrides: list[str] | tuple[str, ...] = ()) -> Config:
+    """Builds a Config from a nested dict and `section.key=value` overrides, rejecting
+    unknown sections and keys; an error in an overridden value names its `--set`."""
+    raw, sources = _apply_overrides(raw, overrides)
     valid = list(_TOP) + list(_SECTIONS)
     unknown = sorted(set(raw) - set(valid))
     if unknown:
@@ -387,7 +447,8 @@ def config_from_dict(raw: dict[str, Any], where: str = "<config>") -> Config:
         values = raw.get(name, {})
         if not isinstance(values, dict):
             raise ConfigError(f"{where}: [{name}] must be a table")
-        sections[name] = _section(f"{where} [{name}]", cls, values)
+        sections[name] = _section(f"{where} [{name}]", cls, values, name,
+                                  {k: v for (sec, k), v in sources.items() if sec == name})
     top = {k: _check_value(where, k, str, raw[k]) for k in _TOP if k in raw}
     try:
         return Config(**top, **sections)
@@ -417,7 +478,13 @@ def _parse_literal(text: str) -> Any:
 
 def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
     """Applies `section.key=value` overrides to a raw nested dict (returns a copy)."""
+    return _apply_overrides(raw, overrides)[0]
+
+
+def _apply_overrides(raw, overrides):
+    """(the overridden copy of raw, {(section, key): "--set section.key=value"})."""
     out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in raw.items()}
+    sources: dict[tuple[str, str], str] = {}
     for item in overrides or ():
         if "=" not in item:
             raise ConfigError(f"--set {item!r}: expected section.key=value")
@@ -427,6 +494,8 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...])
         if len(parts) == 1 and parts[0] in _TOP:
             out[parts[0]] = value
             continue
+        if len(parts) == 2 and parts[0] in out and not isinstance(out[parts[0]], dict):
+            raise ConfigError(f"--set {item!r}: [{parts[0]}] is not a table")
         if len(parts) != 2 or parts[0] not in _SECTIONS:
             raise ConfigError(
                 f"--set {item!r}: expected section.key with section in {list(_SECTIONS)}")
@@ -435,7 +504,8 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str] | tuple[str, ...])
         if key not in valid:
             raise ConfigError(f"--set {item!r}: unknown key {sec}.{key}; valid keys: {valid}")
         out.setdefault(sec, {})[key] = value
-    return out
+        sources[(sec, key)] = f"--set {item.strip()}"
+    return out, sources
 
 
 def list_presets() -> list[str]:
@@ -462,5 +532,4 @@ def load_config(name_or_path: str | Path, overrides: list[str] | tuple[str, ...]
         raw = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from None
-    raw = apply_overrides(raw, overrides)
-    return config_from_dict(raw, where=str(path))
+    return config_from_dict(raw, where=str(path), overrides=overrides)

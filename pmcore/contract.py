@@ -16,13 +16,15 @@ from __future__ import annotations
 
 import numpy as np
 
+from pmcore.errors import UserError
+
 __all__ = [
     "SCENARIO_FIELDS", "BATCH_FIELDS", "TARGET_FIELDS", "META_FIELDS", "ContractError",
     "validate_scenario", "validate_sample", "validate_batch", "model_arrays", "frame",
 ]
 
 
-class ContractError(ValueError):
+class ContractError(UserError, ValueError):
     """An array that breaks a written contract (wrong name, shape or dtype)."""
 
 

@@ -19,6 +19,8 @@ ENV_VARS = {
     "XLA_FLAGS": ("", "passed to XLA as usual (parity check sets fast-compile flags when unset)"),
     "PMJAX_COMPILE_CACHE": ("=DIR", "the persistent XLA compilation cache folder when "
                                     "--compile-cache is not given (pmjax/compile_cache.py)"),
+    "PM_DEBUG": ("=1", "an error prints its Python traceback (as --debug does) instead of the "
+                       "one-line message with exit status 2 (pmcore/errors.py)"),
     "JAX_COORDINATOR_ADDRESS": ("=HOST:PORT", "with JAX_NUM_PROCESSES and JAX_PROCESS_ID: "
                                               "`pmjax train` runs jax.distributed.initialize "
                                               "and trains data parallel over every host's "

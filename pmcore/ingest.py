@@ -30,6 +30,7 @@ from av2.map.map_api import ArgoverseStaticMap
 from pmcore.centerlines import midpoint_lines
 from pmcore.config import DataConfig
 from pmcore.contract import validate_scenario
+from pmcore.errors import UserError
 
 __all__ = [
     "ScenarioError", "IngestReport", "load_scenario", "ingest_scenario", "scenario_paths",
@@ -53,7 +54,7 @@ MAX_ABS_POSITION = 1e6
 MAX_SPEED = 200.0
 
 
-class ScenarioError(ValueError):
+class ScenarioError(UserError, ValueError):
     """A scenario that cannot be ingested; `reason` names the problem (file, key or value)."""
 
     def __init__(self, scenario_id: str, reason: str):
@@ -195,10 +196,34 @@ def _tracks(sid: str, table: pa.Table, cfg: DataConfig, report: IngestReport) ->
     }
 
 
+MAP_KEYS = ("drivable_areas", "lane_segments", "pedestrian_crossings")
+
+
+def _check_map_json(sid: str, map_path: Path) -> None:
+    """Refuses a map file that is not JSON or not an AV2 log map archive, naming what it lacks."""
+    import json
+
+    try:
+        raw = json.loads(map_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ScenarioError(sid, f"cannot read map {map_path}: not valid JSON ({e})") from None
+    missing = [k for k in MAP_KEYS if not isinstance(raw, dict) or k not in raw]
+    if missing:
+        got = sorted(raw)[:8] if isinstance(raw, dict) else type(raw).__name__
+        raise ScenarioError(sid, f"map file {map_path} is not an AV2 log map archive: it lacks "
+                                 f"{missing} (it has {got}); use the log_map_archive_<id>.json "
+                                 "of the AV2 download")
+    if not isinstance(raw["lane_segments"], dict):
+        raise ScenarioError(sid, f"map file {map_path}: lane_segments is a "
+                                 f"{type(raw['lane_segments']).__name__}, expected an object "
+                                 "of lane segments by id")
+
+
 def _lanes(sid: str, map_path: Path, cfg: DataConfig, report: IngestReport) -> dict:
     """lane_positions (L, P, 2) and lane_attr (L, 3) from the map JSON."""
     if not map_path.exists():
         raise ScenarioError(sid, f"map file {map_path} does not exist")
+    _check_map_json(sid, map_path)
     try:
         am = ArgoverseStaticMap.from_json(map_path)
         segments = am.get_scenario_lane_segments()

@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from pmcore.config import LLMConfig
+from pmcore.errors import UserError, first_nonfinite
 
 __all__ = [
     "FORMAT", "LLMWeightsError", "expected_llm_shapes", "save_llm_weights", "load_llm_weights",
@@ -47,7 +48,7 @@ __all__ = [
 FORMAT = "pangumotion-llm-v1"
 
 
-class LLMWeightsError(ValueError):
+class LLMWeightsError(UserError, ValueError):
     """A weights file that does not match the config or the format."""
 
 
@@ -91,6 +92,11 @@ def check_llm_tensors(tensors: dict[str, np.ndarray], cfg: LLMConfig, where: str
             raise LLMWeightsError(f"{where}: {k} has shape {tuple(t.shape)}, expected {shape}")
         if t.dtype != np.float32:
             raise LLMWeightsError(f"{where}: {k} has dtype {t.dtype}, expected float32")
+    bad = first_nonfinite((k, tensors[k]) for k in want)
+    if bad is not None:
+        raise LLMWeightsError(f"{where}: tensor {bad[0]} is not finite ({bad[1]}): the file "
+                              "is damaged or was converted from a broken checkpoint; "
+                              "convert it again")
 
 
 def save_llm_weights(path: str | Path, tensors: dict[str, np.ndarray], cfg: LLMConfig, *,
@@ -117,20 +123,45 @@ def save_llm_weights(path: str | Path, tensors: dict[str, np.ndarray], cfg: LLMC
     return path
 
 
+_CONVERT = "make one with `parity convert pangu --hf DIR --layers L --out FILE`"
+
+
+def _sniff(path: Path) -> str:
+    """What a file that safetensors cannot open looks like, from its first bytes."""
+    with open(path, "rb") as f:
+        head = f.read(8)
+    if head[:1] == b"\x80":
+        return "a Python pickle (e.g. a torch .bin/.pt file)"
+    if head[:2] == b"PK":
+        return "a zip archive (e.g. a torch .pt/.bin file)"
+    if len(head) < 8:
+        return f"{path.stat().st_size} bytes long"
+    return "not in the safetensors layout, or truncated"
+
+
 def read_llm_metadata(path: str | Path) -> dict:
     from safetensors import safe_open
 
     path = Path(path)
+    if path.is_dir():
+        raise LLMWeightsError(f"llm.weights {path} is a directory: pass the converted "
+                              f".safetensors file ({_CONVERT})")
     if not path.is_file():
-        raise LLMWeightsError(f"LLM weights file {path} does not exist "
-                              "(make one with `parity convert pangu --hf DIR --out FILE`)")
+        raise LLMWeightsError(f"LLM weights file {path} does not exist ({_CONVERT})")
     try:
         with safe_open(str(path), framework="numpy") as f:
             meta = dict(f.metadata() or {})
     except Exception as e:  # safetensors raises its own error types
-        raise LLMWeightsError(f"{path}: not a readable safetensors file: {e}") from None
+        raise LLMWeightsError(f"{path}: not a safetensors file ({_sniff(path)}; safetensors "
+                              f"says: {e}); llm.weights takes a converted weights file "
+                              f"({_CONVERT})") from None
     if meta.get("format") != FORMAT:
-        raise LLMWeightsError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r}")
+        if "format" not in meta:
+            raise LLMWeightsError(
+                f"{path}: a safetensors file without the {FORMAT!r} metadata, i.e. not a "
+                f"converted LLM weights file (a Hugging Face model.safetensors?): {_CONVERT}")
+        raise LLMWeightsError(f"{path}: format {meta.get('format')!r}, expected {FORMAT!r} "
+                              f"({_CONVERT})")
     return meta
 
 
@@ -150,12 +181,19 @@ def load_llm_weights(path: str | Path, cfg: LLMConfig) -> dict[str, np.ndarray]:
                               f"{list(cfg.layers)}")
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="numpy") as f:  # numpy cannot read bf16: check first
-        for k in f.keys():
-            dtype = f.get_slice(k).get_dtype()
-            if dtype != "F32":
-                raise LLMWeightsError(f"{path}: {k} has dtype {dtype}, expected float32 (F32)")
-    tensors = load_file(str(path))
+    try:
+        with safe_open(str(path), framework="numpy") as f:  # numpy cannot read bf16: check first
+            for k in f.keys():
+                dtype = f.get_slice(k).get_dtype()
+                if dtype != "F32":
+                    raise LLMWeightsError(f"{path}: {k} has dtype {dtype}, expected float32 "
+                                          "(F32)")
+        tensors = load_file(str(path))
+    except LLMWeightsError:
+        raise
+    except Exception as e:  # a truncated or damaged body
+        raise LLMWeightsError(f"{path}: cannot read the tensors ({type(e).__name__}: {e}); "
+                              f"the file is damaged: convert it again") from None
     check_llm_tensors(tensors, cfg, str(path))
     return tensors
 

@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from pmcore.config import DataConfig
 from pmcore.contract import SCENARIO_FIELDS, ContractError, validate_scenario
+from pmcore.errors import DataError
 from pmcore.ingest import SPLITS, ScenarioError, ingest_scenario
 
 __all__ = ["Summary", "preprocess", "find_scenarios", "load_npz", "save_npz", "read_index",
@@ -171,7 +172,7 @@ def preprocess(raw_dir: str | Path, out_dir: str | Path, workers: int = 1,
     raw_dir, out_dir = Path(raw_dir), Path(out_dir)
     if not raw_dir.is_dir():
         raise FileNotFoundError(f"raw directory {raw_dir} does not exist")
-    out_dir.mkdir(parents=True, exist_ok=True)
+    _check_writable(out_dir)
     old = _check_settings(out_dir, cfg)
     summary = Summary(out_dir=str(out_dir))
     entries: dict[str, dict] = {}
@@ -212,6 +213,18 @@ def preprocess(raw_dir: str | Path, out_dir: str | Path, workers: int = 1,
     _write_json(out_dir / "failures.json", summary.failed)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _check_writable(out_dir: Path) -> None:
+    """Refuses an output folder that cannot be created or written, before any work."""
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / f".write_probe.{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise DataError(f"cannot write to {out_dir} ({e.strerror or e}): choose a writable "
+                        "output folder or fix its permissions") from None
 
 
 def _track(results, bar):

@@ -7,30 +7,76 @@ Each holds `state` (params, optimizer state, BatchNorm stats, step: everything b
 LLM arrays) and `meta` (JSON: step, epoch, batch_in_epoch, data seed, rng seed, config,
 llm_identity). The frozen block is recorded by identity only (sha256 of the weights file or
 "random:<seed>"); restoring into a model whose block has another identity is refused.
+
+Faults: orbax writes a step into a temporary folder and renames it when complete; after each
+save, `<dir>/manifests/<last|best>/<step>.json` records the sha256 of every file of the step.
+`restore` checks those sums (a truncated, changed or deleted file is an error naming it), turns
+any orbax error into a CheckpointError that names the step and, when the checkpoint's config
+differs from the run's in the model or llm sections, the keys that differ, and refuses a state
+holding NaN or infinity. `restore_newest` tries the steps newest first and restores the first
+intact one, with a one-line warning for each one skipped.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+import sys
 from pathlib import Path
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 
 from pmcore.config import config_to_dict
+from pmcore.errors import UserError, first_nonfinite
+from pmcore.rundir import write_atomic
 from pmjax.layers import Frozen
 from pmjax.train import replicate
 
-__all__ = ["CheckpointError", "Checkpointer"]
+__all__ = ["CheckpointError", "Checkpointer", "has_checkpoint"]
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(UserError, RuntimeError):
     """A checkpoint that cannot be restored into this run."""
 
 
 def _split(state):
     frozen, rest = nnx.split_state(state, Frozen, ...)
     return frozen, rest
+
+
+def _steps_in(d: Path) -> list[int]:
+    return sorted(int(p.name) for p in d.iterdir() if p.is_dir() and p.name.isdigit()) \
+        if d.is_dir() else []
+
+
+def has_checkpoint(directory: str | Path) -> bool:
+    """Whether `directory` holds a pmjax checkpoint (any step under last/ or best/), without
+    creating anything."""
+    d = Path(directory).expanduser()
+    return bool(_steps_in(d / "last") or _steps_in(d / "best"))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _config_diff(saved: dict, cfg) -> list[str]:
+    """`section.key (checkpoint A, this run B)` for the model / llm keys that differ."""
+    now = config_to_dict(cfg)
+    out = []
+    for sec in ("model", "llm"):
+        for k, v in now.get(sec, {}).items():
+            old = saved.get(sec, {}).get(k, v)
+            if old != v:
+                out.append(f"{sec}.{k} (checkpoint {old!r}, this run {v!r})")
+    return out
 
 
 class Checkpointer:
@@ -48,6 +94,44 @@ class Checkpointer:
             self.directory / "best", options=ocp.CheckpointManagerOptions(
                 max_to_keep=keep_best, best_fn=lambda m: m["minADE6"], best_mode="min",
                 create=True, enable_async_checkpointing=False))
+
+    def _manager(self, best: bool):
+        return self.best if best else self.last
+
+    def _manifest(self, best: bool, step: int) -> Path:
+        return self.directory / "manifests" / ("best" if best else "last") / f"{step}.json"
+
+    def _write_manifest(self, best: bool, step: int) -> None:
+        """The sha256 of every file of a saved step; manifests of deleted steps are removed."""
+        root = Path(str(self._manager(best).directory)) / str(step)
+        sums = {p.relative_to(root).as_posix(): _sha256(p)
+                for p in sorted(root.rglob("*")) if p.is_file()}
+        path = self._manifest(best, step)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        write_atomic(path, json.dumps({"step": step, "files": sums}, indent=0))
+        keep = {str(s) for s in self._manager(best).all_steps()}
+        for old in path.parent.glob("*.json"):
+            if old.stem not in keep:
+                old.unlink(missing_ok=True)
+
+    def verify(self, step: int, best: bool = False) -> bool:
+        """Checks a step's files against its manifest; False when it has none (not checked)."""
+        root = Path(str(self._manager(best).directory)) / str(step)
+        path = self._manifest(best, step)
+        if not path.is_file():
+            return False
+        try:
+            sums = json.loads(path.read_text())["files"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise CheckpointError(f"{path}: damaged checksum manifest of {root}") from None
+        for rel, want in sums.items():
+            f = root / rel
+            if not f.is_file():
+                raise CheckpointError(f"{root}: {rel} is missing")
+            if _sha256(f) != want:
+                raise CheckpointError(f"{root}: {rel} is damaged (its sha256 differs from the "
+                                      "one recorded at save)")
+        return True
 
     def _meta(self, trainer, step, epoch, batch_in_epoch, extra):
         model = nnx.merge(trainer.graphdef, trainer.state)[0]
@@ -76,6 +160,8 @@ class Checkpointer:
             mngr.delete(step)
         mngr.save(step, args=args, metrics=dict(metrics) if best else None, force=True)
         mngr.wait_until_finished()
+        if jax.process_index() == 0:
+            self._write_manifest(best, step)
         return step
 
     def latest_step(self) -> int | None:
@@ -85,28 +171,92 @@ class Checkpointer:
         return list(self.best.all_steps())
 
     def read_meta(self, step: int | None = None, best: bool = False) -> dict:
-        mngr = self.best if best else self.last
+        mngr = self._manager(best)
         step = mngr.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"{mngr.directory}: no checkpoint")
-        return mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        try:
+            meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))
+            meta = meta["meta"]
+        except Exception as e:  # noqa: BLE001 - orbax raises many kinds
+            raise CheckpointError(f"{mngr.directory / str(step)}: cannot read its meta "
+                                  f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})"
+                                  ) from None
+        if not isinstance(meta, dict) or "step" not in meta:
+            raise CheckpointError(f"{mngr.directory / str(step)}: its meta is not a pmjax "
+                                  "checkpoint's")
+        return meta
+
+    def candidates(self, prefer_best: bool = False) -> list[tuple[bool, int]]:
+        """(best, step) of every checkpoint in restore order: newest first (last/ before best/
+        at the same step), or with prefer_best the best by minADE6 first."""
+        last = [(False, s) for s in self.last.all_steps()]
+        best = [(True, s) for s in self.best.all_steps()]
+        order = sorted(last + best, key=lambda c: (-c[1], c[0]))
+        if prefer_best and best:
+            top = (True, self.best.best_step())
+            order = [top] + [c for c in order if c != top]
+        return order
+
+    def restore_newest(self, trainer, prefer_best: bool = False, warn=None) -> dict:
+        """Restores the first intact checkpoint of `candidates` (module doc); each one skipped
+        is reported through `warn` (default: one line on stderr). Raises the newest's error
+        when none restores."""
+        warn = warn or (lambda text: print(f"pmjax: warning: {text}", file=sys.stderr))
+        order = self.candidates(prefer_best)
+        if not order:
+            raise CheckpointError(f"{self.directory}: no checkpoint to restore")
+        first = None
+        for n, (best, step) in enumerate(order):
+            try:
+                meta = self.restore(trainer, step, best=best)
+            except CheckpointError as e:
+                first = first or e
+                nxt = order[n + 1] if n + 1 < len(order) else None
+                warn(f"{e}; " + (f"trying {self._manager(nxt[0]).directory / str(nxt[1])}"
+                                 if nxt else "no other checkpoint to try"))
+                continue
+            meta["restored_from"] = str(self._manager(best).directory / str(step))
+            return meta
+        raise first
 
     def restore(self, trainer, step: int | None = None, best: bool = False) -> dict:
-        """Loads a checkpoint into `trainer.state` (in place); returns its meta."""
-        mngr = self.best if best else self.last
+        """Loads a checkpoint into `trainer.state` (in place) after checking it (module doc);
+        returns its meta."""
+        mngr = self._manager(best)
         step = mngr.latest_step() if step is None else step
         if step is None:
             raise CheckpointError(f"{mngr.directory}: no checkpoint to restore")
+        where = mngr.directory / str(step)
+        self.verify(step, best)
         meta = self.read_meta(step, best)
         model = nnx.merge(trainer.graphdef, trainer.state)[0]
         if meta.get("llm_identity", "") != model.llm_identity:
             raise CheckpointError(
-                f"{mngr.directory / str(step)}: trained with LLM block "
-                f"{meta.get('llm_identity')!r}, this model has {model.llm_identity!r}")
+                f"{where}: trained with LLM block "
+                f"{meta.get('llm_identity')!r}, this model has {model.llm_identity!r} "
+                "(pass the llm.weights it was trained with)")
         frozen, rest = _split(trainer.state)
         target = jax.tree.map(ocp.utils.to_shape_dtype_struct, rest.to_pure_dict())
-        got = mngr.restore(step, args=ocp.args.Composite(
-            state=ocp.args.StandardRestore(target)))["state"]
+        try:
+            got = mngr.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(target)))["state"]
+        except Exception as e:  # noqa: BLE001 - orbax / tensorstore raise many kinds
+            diff = _config_diff(meta.get("config", {}), trainer.cfg)
+            if diff:
+                raise CheckpointError(
+                    f"{where} does not fit this model: its config differs in "
+                    f"{'; '.join(diff[:6])}{' ...' if len(diff) > 6 else ''}; pass the "
+                    "--config (and --set) it was trained with") from None
+            text = str(e).splitlines()[0] if str(e) else ""
+            raise CheckpointError(f"{where}: cannot restore its state ({type(e).__name__}: "
+                                  f"{text[:300]})") from None
+        if jax.process_count() == 1:
+            leaves = jax.tree_util.tree_flatten_with_path(got)[0]
+            bad = first_nonfinite((jax.tree_util.keystr(p), np.asarray(v)) for p, v in leaves)
+            if bad is not None:
+                raise CheckpointError(f"{where}: tensor {bad[0]} is not finite ({bad[1]}); "
+                                      "refusing to restore it")
         nnx.replace_by_pure_dict(rest, got)
         # re-split through the graph and placed as a fresh Trainer's state (train.replicate):
         # the same layout and placement, so the compiled train and eval steps are reused

@@ -1,6 +1,7 @@
 """`pmjax`: train, evaluate, predict, inspect and benchmark the JAX twin.
 
-    pmjax train   --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--resume]
+    pmjax train   --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
+                  [--resume | --overwrite]
     pmjax eval    --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
     pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
     pmjax info    --config FILE [--set k=v]... [--json FILE]
@@ -11,6 +12,11 @@ N synthetic AV2 scenes (plus N//4 val and test scenes) are written to <out>/data
 preprocessed into <out>/data/processed. Training writes <out>/metrics.jsonl,
 <out>/learning_curve.png, checkpoints under <out>/checkpoints and scene plots under
 <out>/plots; --ckpt defaults to <out>/checkpoints (best checkpoint, else latest).
+
+An output folder belongs to one run (pmcore.rundir): a command holds <out>/.lock while it
+writes, and `train` into a folder that holds a run needs --resume (continue from the newest
+intact checkpoint; the log is cut back to its step) or --overwrite (start again). Errors are one
+line on stderr with exit status 2 (pmcore.errors; --debug or PM_DEBUG=1 for the traceback).
 """
 
 from __future__ import annotations
@@ -21,15 +27,22 @@ import sys
 from pathlib import Path
 
 from pmcore.envhelp import environment_help
+from pmcore.errors import DataError, RunDirError, add_debug_flag, cli_main, positive_int
 
 __all__ = ["main"]
+
+# what makes a folder a run's, and what --overwrite removes (the synthetic data cache stays)
+RUN_MARKERS = ("checkpoints", "metrics.jsonl")
+RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "config.json", "learning_curve.png", "plots")
 
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pmjax", description=__doc__.split("\n\n")[0],
                                 epilog=environment_help("PM_MALLOC_TUNE", "PMJAX_COMPILE_CACHE",
-                                                       "JAX_COORDINATOR_ADDRESS", "XLA_FLAGS"),
+                                                       "JAX_COORDINATOR_ADDRESS", "XLA_FLAGS",
+                                                       "PM_DEBUG"),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_debug_flag(p)
     sub = p.add_subparsers(dest="cmd", required=True)
     helps = {"train": "train (data parallel over every device; JAX_COORDINATOR_ADDRESS for hosts)",
              "eval": "evaluate a checkpoint on a split (default val): minADE/minFDE/MR/brier",
@@ -45,12 +58,16 @@ def _parser() -> argparse.ArgumentParser:
             continue
         src = s.add_mutually_exclusive_group(required=True)
         src.add_argument("--data", help="preprocessed data folder (index.json)")
-        src.add_argument("--synthetic", type=int, help="generate N synthetic training scenes")
+        src.add_argument("--synthetic", type=positive_int,
+                         help="generate N synthetic training scenes")
         s.add_argument("--out", required=True, help="output folder")
         s.add_argument("--no-progress", action="store_true")
         if name == "train":
-            s.add_argument("--resume", action="store_true", help="continue from the latest "
-                           "checkpoint in <out>/checkpoints")
+            again = s.add_mutually_exclusive_group()
+            again.add_argument("--resume", action="store_true", help="continue the run in "
+                               "--out from its newest intact checkpoint")
+            again.add_argument("--overwrite", action="store_true", help="replace the run in "
+                               "--out (its checkpoints, log and plots are deleted first)")
         else:
             s.add_argument("--ckpt", help="checkpoint folder (default <out>/checkpoints)")
             s.add_argument("--split", default="val" if name == "eval" else "test")
@@ -82,11 +99,43 @@ def _synthetic(out: Path, n: int, cfg) -> Path:
     return proc
 
 
+def _data_root(data: str) -> Path:
+    """A --data folder with an index.json, or a DataError that says what the folder holds."""
+    from pmcore.preprocess import find_scenarios
+
+    root = Path(data)
+    if not root.is_dir():
+        raise DataError(f"--data {root}: no such directory (give a `pmcore preprocess` output "
+                        "folder, or --synthetic N)")
+    if not (root / "index.json").is_file():
+        n = len(find_scenarios(root))
+        if n:
+            raise DataError(f"--data {root}: {n} raw AV2 scenarios and no index.json: "
+                            f"preprocess them first (`pmcore preprocess --raw {root} --out "
+                            "DIR`) and pass --data DIR")
+        raise DataError(f"--data {root}: no index.json and no scenario_*.parquet under it "
+                        "(give a `pmcore preprocess` output folder)")
+    return root
+
+
 def _datasets(args, cfg):
     from pmcore.dataset import SceneDataset
 
-    root = _synthetic(Path(args.out), args.synthetic, cfg) if args.synthetic else Path(args.data)
+    root = (_synthetic(Path(args.out), args.synthetic, cfg) if args.synthetic
+            else _data_root(args.data))
     return lambda split: SceneDataset(root, cfg.data, split=split)
+
+
+def _lock(args, prog: str):
+    """The run lock of --out (process 0 only; the other hosts write nothing)."""
+    import contextlib
+
+    import jax
+    from pmcore.rundir import RunLock
+
+    if jax.process_index() != 0:
+        return contextlib.nullcontext()
+    return RunLock(Path(args.out), prog)
 
 
 def _trainer(cfg, steps_per_epoch: int):
@@ -124,14 +173,23 @@ def _plots(trainer, loader, out: Path, n: int) -> None:
             done += 1
 
 
+def _ckpt_dir(args) -> Path:
+    """--ckpt (default <out>/checkpoints), checked to hold a checkpoint before any work."""
+    from pmjax.checkpoint import has_checkpoint
+
+    d = Path(args.ckpt) if args.ckpt else Path(args.out) / "checkpoints"
+    if not has_checkpoint(d):
+        raise RunDirError(f"no pmjax checkpoint in {d}: train first (`pmjax train --out "
+                          f"{Path(args.out)}`) or pass --ckpt DIR")
+    return d
+
+
 def _restore(trainer, args):
     from pmjax.checkpoint import Checkpointer
 
-    ck = Checkpointer(args.ckpt or Path(args.out) / "checkpoints")
-    best = bool(ck.best_steps())
-    meta = ck.restore(trainer, best=best)
-    print(f"pmjax: restored step {meta['step']} ({'best' if best else 'latest'}) from "
-          f"{ck.directory}")
+    ck = Checkpointer(_ckpt_dir(args))
+    meta = ck.restore_newest(trainer, prefer_best=True)
+    print(f"pmjax: restored step {meta['step']} from {meta['restored_from']}")
     ck.close()
 
 
@@ -140,24 +198,45 @@ def _cmd_train(args, cfg) -> int:
     from pmjax.checkpoint import Checkpointer
     from pmjax.train import fit
 
+    import jax
+    from pmcore.config import config_to_dict
+    from pmcore.rundir import claim_run_dir, truncate_log, write_atomic
+
     out = Path(args.out).resolve()
+    main_process = jax.process_index() == 0
+    if main_process:
+        claim_run_dir(out, RUN_MARKERS, args.resume, args.overwrite, RUN_OUTPUTS, "pmjax train")
     datasets = _datasets(args, cfg)
     train_ds = datasets("train")
     if len(train_ds) == 0:
-        print("pmjax: no training scenes", file=sys.stderr)
-        return 2
+        raise DataError(f"{train_ds_root(args, out)}: no train scenes in its index.json")
     val_ds = datasets("val")
     train_loader = _loader(train_ds, cfg, shuffle=True)
     val_loader = _loader(val_ds if len(val_ds) else train_ds, cfg, False, cfg.eval.batch_size)
     trainer = _trainer(cfg, len(train_loader))
     ck = Checkpointer(out / "checkpoints", keep_best=cfg.train.keep_best)
     start_epoch = start_batch = 0
-    if args.resume and ck.latest_step() is not None:
-        meta = ck.restore(trainer)
-        start_epoch, start_batch = meta["epoch"], meta["batch_in_epoch"]
-        print(f"pmjax: resumed at step {meta['step']}, epoch {start_epoch}")
-    (out / "config.json").write_text(json.dumps(
-        __import__("pmcore.config", fromlist=["x"]).config_to_dict(cfg), indent=1))
+    if args.resume:
+        if ck.candidates():
+            meta = ck.restore_newest(trainer)
+            start_epoch, start_batch = meta["epoch"], meta["batch_in_epoch"]
+            print(f"pmjax: resumed at step {meta['step']}, epoch {start_epoch} from "
+                  f"{meta['restored_from']}")
+        else:
+            meta = {"step": 0}
+            print(f"pmjax: --resume: no checkpoint in {ck.directory}; starting at step 0")
+        if main_process:
+            dropped = truncate_log(out / "metrics.jsonl", meta["step"])
+            if dropped:
+                print(f"pmjax: dropped {dropped} log rows after step {meta['step']} from "
+                      f"{out / 'metrics.jsonl'}")
+        if start_epoch >= cfg.train.epochs:
+            print(f"pmjax: the run in {out} is complete (epoch {start_epoch} of "
+                  f"{cfg.train.epochs}); nothing to train")
+            ck.close()
+            return 0
+    if main_process:
+        write_atomic(out / "config.json", json.dumps(config_to_dict(cfg), indent=1))
     val = fit(trainer, train_loader, out, val_loader, ck, start_epoch, start_batch,
               progress=not args.no_progress)
     ck.close()
@@ -171,10 +250,10 @@ def _restored_split(args, cfg):
     """The (out dir, loader over --split, restored trainer) that eval and predict share, or
     None when the split holds no scenes (reported)."""
     out = Path(args.out).resolve()
+    _ckpt_dir(args)  # before any data is written into --out
     ds = _datasets(args, cfg)(args.split)
     if len(ds) == 0:
-        print(f"pmjax: no {args.split} scenes", file=sys.stderr)
-        return None
+        raise DataError(f"{train_ds_root(args, out)}: no {args.split} scenes in its index.json")
     loader = _loader(ds, cfg, False, cfg.eval.batch_size)
     trainer = _trainer(cfg, 1)
     _restore(trainer, args)
@@ -184,10 +263,7 @@ def _restored_split(args, cfg):
 def _cmd_eval(args, cfg) -> int:
     from pmjax.train import evaluate
 
-    setup = _restored_split(args, cfg)
-    if setup is None:
-        return 2
-    out, loader, trainer = setup
+    out, loader, trainer = _restored_split(args, cfg)
     metrics = evaluate(trainer, loader, progress=not args.no_progress)
     out.mkdir(parents=True, exist_ok=True)
     (out / f"eval_{args.split}.json").write_text(json.dumps(metrics, indent=1))
@@ -202,10 +278,7 @@ def _cmd_predict(args, cfg) -> int:
 
     from pmjax.submission import to_global, write_submission
 
-    setup = _restored_split(args, cfg)
-    if setup is None:
-        return 2
-    out, loader, trainer = setup
+    out, loader, trainer = _restored_split(args, cfg)
     rows = []
     for batch in tqdm(loader.epoch(0), total=len(loader), disable=args.no_progress):
         pred = jax.device_get(trainer.predict(batch))
@@ -233,8 +306,17 @@ def _cmd_info(args, cfg) -> int:
     return 0
 
 
+def train_ds_root(args, out: Path) -> Path:
+    return out / "data" / "processed" if args.synthetic else Path(args.data)
+
+
 def main(argv=None) -> int:
-    from pmcore.config import ConfigError, load_config
+    """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
+    return cli_main("pmjax", _main, argv)
+
+
+def _main(argv) -> int:
+    from pmcore.config import load_config
 
     args = _parser().parse_args(argv)
     if args.cmd != "info":
@@ -246,16 +328,17 @@ def main(argv=None) -> int:
         from pmcore.bench import bench_cli
         from pmjax.bench import run_bench
         return bench_cli(args, run_bench)
-    try:
-        cfg = load_config(args.config, args.set)
-    except ConfigError as e:
-        print(f"pmjax: {e}", file=sys.stderr)
-        return 2
-    if args.cmd != "info":
-        from pmjax.train import init_distributed
-        init_distributed()  # before any JAX computation
-    return {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict,
-            "info": _cmd_info}[args.cmd](args, cfg)
+    cfg = load_config(args.config, args.set)
+    run = {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict,
+           "info": _cmd_info}[args.cmd]
+    if args.cmd == "info":
+        return run(args, cfg)
+    if args.cmd in ("eval", "predict"):
+        _ckpt_dir(args)  # no checkpoint: refused before anything is written into --out
+    from pmjax.train import init_distributed
+    init_distributed()  # before any JAX computation
+    with _lock(args, f"pmjax {args.cmd}"):
+        return run(args, cfg)
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from pmcore.config import Config
 from pmcore.contract import model_arrays
+from pmcore.errors import NonFiniteError
 from pmjax.loss import clip_loss
 from pmjax.optim import make_optimizer
 
@@ -199,12 +200,34 @@ def evaluate(trainer: Trainer, loader, epoch: int = 0, progress: bool = False) -
     return result
 
 
+def check_finite_step(step: int, metrics: dict, batch: dict) -> None:
+    """Raises NonFiniteError naming the step and the batch's scenario ids when the loss or the
+    gradient norm of a train step is NaN or infinite."""
+    vals = {k: float(v) for k, v in jax.device_get(
+        {k: metrics[k] for k in ("loss", "grad_norm") if k in metrics}).items()}
+    bad = {k: v for k, v in vals.items() if not np.isfinite(v)}
+    if bad:
+        ids = [str(x) for x in batch.get("scenario_id", [])]
+        raise NonFiniteError(
+            f"train step {step}: non-finite {', '.join(f'{k} {v}' for k, v in bad.items())} on "
+            f"the batch of scenarios {ids}; training stops here and no checkpoint holds this "
+            "step (lower train.lr, or check these scenes and llm.weights)")
+
+
+def check_finite_eval(step: int, metrics: dict) -> None:
+    bad = {k: v for k, v in metrics.items() if isinstance(v, float) and not np.isfinite(v)}
+    if bad:
+        raise NonFiniteError(f"validation after train step {step}: non-finite {bad}; training "
+                             "stops here and no best checkpoint holds this step")
+
+
 def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=None,
         start_epoch: int = 0, start_batch: int = 0, progress: bool = True) -> dict:
     """Epochs of train steps with JSONL logging (`<out>/metrics.jsonl`), checkpoints every
     `train.ckpt_every_steps` and at each epoch end, validation + best-k every
     `train.eval_every_epochs`. Resumes at (start_epoch, start_batch); returns the last
-    validation metrics."""
+    validation metrics. A non-finite loss, gradient norm or validation metric raises
+    NonFiniteError before it is logged or checkpointed."""
     from pathlib import Path
     from tqdm import tqdm
 
@@ -226,6 +249,7 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
                 continue
             metrics = trainer.step(batch, rng)
             step = trainer.step_count
+            check_finite_step(step, metrics, batch)
             if step % max(t.log_every, 1) == 0 or i == len(train_loader) - 1:
                 row = {k: float(v) for k, v in jax.device_get(metrics).items()}
                 log.write({"step": step, "epoch": epoch, "lr": lr, **row})
@@ -243,6 +267,7 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
         if val_loader is not None and ((t.eval_every_epochs and (epoch + 1) % t.eval_every_epochs
                                         == 0) or last_epoch):
             last_val = evaluate(trainer, val_loader, progress=progress)
+            check_finite_eval(trainer.step_count, last_val)
             log.write({"step": trainer.step_count, "epoch": epoch, **last_val})
             if checkpointer:
                 checkpointer.save(trainer, epoch + 1, 0, metrics=last_val, best=True)

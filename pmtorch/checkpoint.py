@@ -3,28 +3,41 @@
 `<dir>/<name>.safetensors` holds `model/<state_dict key>` (the frozen LLM block excluded: the
 sidecar records its weights' sha256 instead), `optim/<param index>/<state>` and `rng/torch`.
 `<dir>/<name>.json` holds step, epoch, batch position, config, data-order seed, LLM sha256,
-metrics and the optimizer's param groups. `restore` is strict: a missing or unexpected key, a
-shape mismatch or a different LLM weights file is an error that names it.
+metrics, the optimizer's param groups and the sha256 of the safetensors file. `restore` is
+strict: a missing or unexpected key, a shape mismatch, a different LLM weights file, a
+safetensors file whose sha256 is not the sidecar's (truncated, damaged, or a save cut short
+between the two files) or a tensor holding NaN or infinity is an error that names it.
+
+Both files are written to a temporary name, fsynced and renamed, the safetensors file first.
+`save_last` keeps the previous `last` as `prev`; `resume_candidates` lists a folder's
+checkpoints newest first and `restore_newest` restores the first intact one, with a warning
+for each one skipped.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import math
+import os
 import shutil
+import sys
 from pathlib import Path
 
 import torch
 from safetensors.torch import load_file, save_file
 
 from pmcore.config import config_to_dict
+from pmcore.errors import UserError, first_nonfinite
 
 __all__ = ["CheckpointError", "FORMAT", "save_checkpoint", "restore_checkpoint", "BestK",
-           "model_state", "copy_checkpoint"]
+           "model_state", "copy_checkpoint", "save_last", "resume_candidates",
+           "restore_newest"]
 
 FORMAT = "pmtorch-ckpt-v1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint that does not fit the model or the format."""
 
 
@@ -35,6 +48,22 @@ def _paths(path) -> tuple[Path, Path]:
         if s.endswith(suf):
             s = s[: -len(suf)]
     return Path(s + ".json"), Path(s + ".safetensors")
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _unwrap(model):
@@ -64,12 +93,86 @@ def save_checkpoint(path: str | Path, model, optimizer=None, meta: dict | None =
     tensors["rng/torch"] = torch.get_rng_state()
     side = {"format": FORMAT, "config": config_to_dict(m.cfg), "llm_sha256": m.llm_sha256,
             "optimizer_groups": groups, **(meta or {})}
-    for p, write in ((spath, lambda t: save_file(tensors, str(t))),
-                     (jpath, lambda t: t.write_text(json.dumps(side, indent=1, sort_keys=True)))):
-        tmp = p.with_name(p.name + ".partial")
-        write(tmp)
-        tmp.replace(p)
+    stmp = spath.with_name(spath.name + ".partial")
+    save_file(tensors, str(stmp))
+    _fsync(stmp)
+    side["safetensors_sha256"] = _sha256(stmp)
+    stmp.replace(spath)
+    jtmp = jpath.with_name(jpath.name + ".partial")
+    with open(jtmp, "w") as f:
+        f.write(json.dumps(side, indent=1, sort_keys=True))
+        f.flush()
+        os.fsync(f.fileno())
+    jtmp.replace(jpath)
     return jpath
+
+
+def save_last(directory: str | Path, model, optimizer=None, meta: dict | None = None) -> Path:
+    """Saves `<directory>/last`, keeping the previous one as `<directory>/prev` (unless it
+    is of the same step, e.g. a step checkpoint that is also the epoch end: then it is
+    replaced and `prev` stays an older step)."""
+    d = Path(directory)
+    try:
+        same = _read_side(d / "last.json").get("step") == (meta or {}).get("step")
+    except (CheckpointError, OSError):
+        same = False
+    if not same:
+        for a, b in zip(_paths(d / "last"), _paths(d / "prev")):
+            if a.exists():
+                os.replace(a, b)
+    return save_checkpoint(d / "last", model, optimizer, meta)
+
+
+def _read_side(jpath: Path) -> dict:
+    try:
+        side = json.loads(jpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"{jpath}: not valid JSON, the sidecar is damaged ({e})") from None
+    if not isinstance(side, dict):
+        raise CheckpointError(f"{jpath}: not a pmtorch checkpoint sidecar")
+    return side
+
+
+def resume_candidates(directory: str | Path) -> list[Path]:
+    """The checkpoints of a folder (their names without suffix), newest step first (`last`
+    before the others at the same step); a sidecar that cannot be read sorts as step -1."""
+    d = Path(directory)
+    found = []
+    for j in d.glob("*.json"):
+        if j.name == "best.json":
+            continue
+        try:
+            side = _read_side(j)
+            step = int(side.get("step", -1)) if side.get("format") == FORMAT else None
+        except (CheckpointError, OSError, ValueError, TypeError):
+            step = -1
+        if step is None:
+            continue
+        found.append((-step, j.stem != "last", j.stem != "prev", j.stem, d / j.stem))
+    for s in d.glob("*.safetensors"):  # a checkpoint whose sidecar is lost
+        if not s.with_suffix(".json").exists():
+            found.append((1, True, True, s.stem, d / s.stem))
+    return [p for *_, p in sorted(found)]
+
+
+def restore_newest(candidates, model, optimizer=None, restore_rng: bool = True, warn=None
+                   ) -> tuple[Path, dict]:
+    """(path, sidecar) of the first of `candidates` that restores; each one skipped is
+    reported through `warn` (default: one line on stderr). Raises the first one's error when
+    none restores."""
+    warn = warn or (lambda text: print(f"pmtorch: warning: {text}", file=sys.stderr))
+    candidates = list(candidates)
+    if not candidates:
+        raise CheckpointError("no checkpoint to restore")
+    first = None
+    for n, path in enumerate(candidates):
+        try:
+            return path, restore_checkpoint(path, model, optimizer, restore_rng)
+        except CheckpointError as e:
+            first = first or e
+            nxt = candidates[n + 1] if n + 1 < len(candidates) else None
+            warn(f"{e}; " + (f"trying {nxt}" if nxt else "no other checkpoint to try"))
+    raise first
 
 
 def restore_checkpoint(path: str | Path, model, optimizer=None, restore_rng: bool = True) -> dict:
@@ -78,7 +181,7 @@ def restore_checkpoint(path: str | Path, model, optimizer=None, restore_rng: boo
     for p in (jpath, spath):
         if not p.is_file():
             raise CheckpointError(f"checkpoint file {p} does not exist")
-    side = json.loads(jpath.read_text())
+    side = _read_side(jpath)
     if side.get("format") != FORMAT:
         raise CheckpointError(f"{jpath}: format {side.get('format')!r}, expected {FORMAT!r}")
     m = _unwrap(model)
@@ -86,7 +189,19 @@ def restore_checkpoint(path: str | Path, model, optimizer=None, restore_rng: boo
         raise CheckpointError(
             f"{jpath}: trained with LLM weights {side.get('llm_sha256')!r}, the model has "
             f"{m.llm_sha256!r} (pass the same --set llm.weights=FILE)")
-    tensors = load_file(str(spath))
+    want_sha = side.get("safetensors_sha256")
+    if want_sha is not None and _sha256(spath) != want_sha:
+        raise CheckpointError(f"{spath}: damaged (its sha256 is not the one {jpath.name} "
+                              "recorded at save)")
+    try:
+        tensors = load_file(str(spath))
+    except Exception as e:  # safetensors raises its own error types on a damaged file
+        raise CheckpointError(f"{spath}: cannot read it ({type(e).__name__}: {e})") from None
+    bad = first_nonfinite((k, v.float().numpy()) for k, v in tensors.items()
+                          if v.is_floating_point())
+    if bad is not None:
+        raise CheckpointError(f"{spath}: tensor {bad[0]} is not finite ({bad[1]}); refusing "
+                              "to restore it")
     ms = {k[6:]: v for k, v in tensors.items() if k.startswith("model/")}
     want = model_state(m)
     missing, extra = sorted(set(want) - set(ms)), sorted(set(ms) - set(want))
@@ -128,8 +243,9 @@ class BestK:
 
     def consider(self, value: float, name: str, model, optimizer=None, meta=None) -> bool:
         """Saves `name` if it is among the k best so far; drops the one it displaces."""
-        if self.k <= 0:
+        if self.k <= 0 or not math.isfinite(float(value)):  # never a NaN "best"
             return False
+        self.entries = [e for e in self.entries if e["name"] != name]  # a step evaluated again
         worst = max(self.entries, key=lambda e: e["value"]) if self.entries else None
         if len(self.entries) >= self.k and value >= worst["value"]:
             return False
@@ -140,7 +256,9 @@ class BestK:
             for p in _paths(self.dir / worst["name"]):
                 p.unlink(missing_ok=True)
         self.entries.sort(key=lambda e: e["value"])
-        self.index.write_text(json.dumps(self.entries, indent=1))
+        tmp = self.index.with_name(self.index.name + ".partial")
+        tmp.write_text(json.dumps(self.entries, indent=1))
+        tmp.replace(self.index)
         return True
 
     @property

@@ -1,8 +1,8 @@
 """`pmtorch`: train, evaluate, predict and inspect the PyTorch twin.
 
     pmtorch train   --config NAME [--set k=v ...] (--data DIR | --synthetic N) --out DIR
-                    [--device auto|npu|cuda|cpu] [--resume CKPT] [--json [FILE]] [--quiet]
-                    [--threads N]
+                    [--device auto|npu|cuda|cpu] [--resume [CKPT] | --overwrite] [--json [FILE]]
+                    [--quiet] [--threads N]
     pmtorch eval    [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
                     [--split val] [--json [FILE]]
     pmtorch predict [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
@@ -12,7 +12,12 @@
                     [--data DIR | --synthetic N] [--json [FILE]]    (pmtorch.bench.run_bench)
 
 Data parallel training: `torchrun --nproc-per-node N -m pmtorch train ...` (hccl on NPU, nccl on
-CUDA, gloo on CPU). Exit status 2 for a usage or data error, with the reason on stderr.
+CUDA, gloo on CPU). Exit status 2 for a usage or data error, with the reason in one line on
+stderr (pmcore.errors; --debug or PM_DEBUG=1 for the traceback).
+
+An output folder belongs to one run (pmcore.rundir): a command holds <out>/.lock while it
+writes, and `train` into a folder that holds a run needs --resume (continue from the newest
+intact checkpoint, or from CKPT; the log is cut back to its step) or --overwrite (start again).
 """
 
 from __future__ import annotations
@@ -25,8 +30,13 @@ from pathlib import Path
 
 import pmtorch  # noqa: F401  (sets TORCH_DEVICE_BACKEND_AUTOLOAD before torch is imported)
 from pmcore.envhelp import environment_help
+from pmcore.errors import add_debug_flag, cli_main, positive_int
 
 __all__ = ["main", "build_parser"]
+
+# what makes a folder a run's, and what --overwrite removes (the data caches stay)
+RUN_MARKERS = ("checkpoints", "log.jsonl")
+RUN_OUTPUTS = ("checkpoints", "log.jsonl", "learning_curve.png", "plots")
 
 
 def _emit(args, obj: dict) -> None:
@@ -50,14 +60,21 @@ def _config(args, side: dict | None = None):
 
 def _model_from(args, info):
     """(model, cfg) from --checkpoint (its config unless --config is given) or --config."""
-    from pmtorch.checkpoint import restore_checkpoint
+    from pmtorch.checkpoint import CheckpointError, _read_side, restore_checkpoint
     from pmtorch.model import build_model
 
     side = None
     if not args.checkpoint:  # default: the best (else last) checkpoint of a run in --out
         ck = Path(args.out) / "checkpoints"
-        if (ck / "best.json").exists() and json.loads((ck / "best.json").read_text()):
-            args.checkpoint = str(ck / json.loads((ck / "best.json").read_text())[0]["name"])
+        best = None
+        if (ck / "best.json").exists():
+            try:
+                best = json.loads((ck / "best.json").read_text())[0]["name"]
+            except (ValueError, LookupError, TypeError):
+                raise CheckpointError(f"{ck / 'best.json'}: damaged or empty best list; pass "
+                                      "--checkpoint CKPT") from None
+        if best:
+            args.checkpoint = str(ck / best)
         elif (ck / "last.json").exists():
             args.checkpoint = str(ck / "last")
         if args.checkpoint:
@@ -67,8 +84,8 @@ def _model_from(args, info):
         jp = Path(str(p)[: -len(".safetensors")] + ".json") if str(p).endswith(".safetensors") \
             else (p if str(p).endswith(".json") else Path(str(p) + ".json"))
         if not jp.is_file():
-            raise FileNotFoundError(f"--checkpoint {p}: no sidecar {jp}")
-        side = json.loads(jp.read_text())
+            raise CheckpointError(f"--checkpoint {p}: no sidecar {jp}")
+        side = _read_side(jp)
     cfg = _config(args, side)
     model = build_model(cfg, seed=cfg.train.seed)
     if args.checkpoint:
@@ -120,7 +137,30 @@ def _single_process(args):
     return DistInfo(device=device, message=msg)
 
 
+def _lock(out: Path, prog: str, main: bool):
+    import contextlib
+
+    from pmcore.rundir import RunLock
+
+    return RunLock(out, prog) if main else contextlib.nullcontext()
+
+
 def _train(args) -> int:
+    import os
+
+    cfg = _config(args)
+    out = Path(args.out)
+    main = int(os.environ.get("RANK", "0")) == 0
+    with _lock(out, "pmtorch train", main):
+        if main:
+            from pmcore.rundir import claim_run_dir
+
+            claim_run_dir(out, RUN_MARKERS, args.resume is not None, args.overwrite,
+                          RUN_OUTPUTS, "pmtorch train")
+        return _train_locked(args, cfg, out)
+
+
+def _train_locked(args, cfg, out: Path) -> int:
     import torch
 
     from pmtorch.data import prepare_data, split_dataset
@@ -129,8 +169,6 @@ def _train(args) -> int:
     from pmtorch.train import DistInfo, fit, init_distributed
 
     info = init_distributed(args.device)
-    cfg = _config(args)
-    out = Path(args.out)
     say = print if info.main and not args.quiet else (lambda *a, **k: None)
     say(info.message)
     root = prepare_data(cfg, out, args.data, args.synthetic, info.main, not args.quiet)
@@ -170,6 +208,19 @@ def _restored_split(args):
     return info, model, cfg, out, split_dataset(root, cfg, args.split)
 
 
+def _locked(run):
+    """eval / predict under the lock of --out (rank 0; the other ranks exit at once)."""
+    import os
+
+    def wrapped(args) -> int:
+        if int(os.environ.get("RANK", "0")) != 0:
+            return 0
+        with _lock(Path(args.out), f"pmtorch {args.command}", True):
+            return run(args)
+    return wrapped
+
+
+@_locked
 def _eval(args) -> int:
     from pmtorch.train import evaluate
 
@@ -186,6 +237,7 @@ def _eval(args) -> int:
                  "plots": plots, "device": info.message})
     return 0
 
+@_locked
 def _predict(args) -> int:
     from pmtorch.submission import add_predictions, write_submission
     from pmtorch.train import run_clip
@@ -234,8 +286,10 @@ COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info,
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
                                 epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS",
-                                                        "TORCH_DEVICE_BACKEND_AUTOLOAD"),
+                                                        "TORCH_DEVICE_BACKEND_AUTOLOAD",
+                                                        "PM_DEBUG"),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_debug_flag(p)
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(s, data: bool = True):
@@ -246,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
         if data:
             g = s.add_mutually_exclusive_group(required=True)
             g.add_argument("--data", default=None, help="preprocessed (index.json) or raw AV2 dir")
-            g.add_argument("--synthetic", type=int, default=0, metavar="N",
+            g.add_argument("--synthetic", type=positive_int, default=0, metavar="N",
                            help="train on N synthetic scenes")
             s.add_argument("--out", required=True, help="output directory")
             s.add_argument("--device", default="auto", choices=["auto", "npu", "cuda", "cpu"])
@@ -257,7 +311,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train (torchrun for data parallelism)")
     common(t)
-    t.add_argument("--resume", default=None, metavar="CKPT", help="checkpoint to resume from")
+    again = t.add_mutually_exclusive_group()
+    again.add_argument("--resume", nargs="?", const="latest", default=None, metavar="CKPT",
+                       help="continue the run in --out from its newest intact checkpoint, or "
+                            "from CKPT")
+    again.add_argument("--overwrite", action="store_true",
+                       help="replace the run in --out (its checkpoints, log and plots are "
+                            "deleted first)")
     for name, split in (("eval", "val"), ("predict", "test")):
         s = sub.add_parser(name, help=f"{name} on a split (default {split})")
         common(s)
@@ -274,13 +334,11 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 def main(argv=None) -> int:
-    from pmcore.config import ConfigError
-    from pmcore.contract import ContractError
-    from pmcore.llm_weights import LLMWeightsError
-    from pmtorch.checkpoint import CheckpointError
-    from pmtorch.data import DataError
-    from pmtorch.device import DeviceError
+    """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
+    return cli_main("pmtorch", _main, argv)
 
+
+def _main(argv) -> int:
     args = build_parser().parse_args(argv)
     from pmcore.malloc import tune_malloc
 
@@ -289,12 +347,7 @@ def main(argv=None) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    try:
-        return COMMANDS[args.command](args)
-    except (ConfigError, ContractError, LLMWeightsError, CheckpointError, DataError, DeviceError,
-            FileNotFoundError) as e:
-        print(f"pmtorch {args.command}: error: {e}", file=sys.stderr)
-        return 2
+    return COMMANDS[args.command](args)
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -11,12 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from pmcore.dataset import SceneDataset
+from pmcore.errors import DataError
 
 __all__ = ["DataError", "prepare_data", "split_dataset"]
-
-
-class DataError(ValueError):
-    """No usable scenes."""
 
 
 def _barrier():

@@ -14,6 +14,7 @@ import os
 import torch
 
 from pmcore.cpu import warn_bf16
+from pmcore.errors import UserError
 
 __all__ = ["DeviceError", "npu_status", "select_device", "distributed_backend", "llm_autocast",
            "device_for_rank", "emulated_bf16_warning"]
@@ -25,7 +26,7 @@ _NPU_FIX = ("install torch-npu matching torch 2.13 (`pip install 'pangumotion[np
 _npu_cache: tuple[bool, str] | None = None
 
 
-class DeviceError(RuntimeError):
+class DeviceError(UserError, RuntimeError):
     """A requested device that this machine cannot provide."""
 
 

@@ -21,9 +21,12 @@ import torch.distributed as dist
 from torch import nn
 
 from pmcore.contract import model_arrays
+from pmcore.errors import NonFiniteError
 from pmcore.metrics import MetricAccumulator, forecast_metric_values
+from pmcore.rundir import truncate_log
 
-from .checkpoint import BestK, restore_checkpoint, save_checkpoint
+from .checkpoint import (BestK, CheckpointError, restore_newest, resume_candidates, save_last,
+                         _paths)
 from .device import distributed_backend, select_device
 from .layers import set_sync_batchnorm
 from .loss import clip_loss, others_count
@@ -181,13 +184,43 @@ class JsonlLog:
                 f.write(json.dumps(row) + "\n")
 
 
+def _resume_list(resume, out: Path | None) -> list[Path]:
+    """The checkpoints to try for `resume`: "latest" -> those of <out>/checkpoints, newest
+    first; a path -> that one, then the others of its folder."""
+    if str(resume) == "latest":
+        return resume_candidates(out / "checkpoints") if out is not None else []
+    path = Path(resume)
+    if path.is_dir():
+        return resume_candidates(path)
+    if not any(p.exists() for p in _paths(path)):
+        raise CheckpointError(f"--resume {path}: no such checkpoint ({_paths(path)[0].name} / "
+                              f"{_paths(path)[1].name})")
+    base = _paths(path)[0].with_suffix("")
+    return [base] + [c for c in resume_candidates(base.parent) if c != base]
+
+
+def _check_step(step: int, row: dict, batch: dict) -> None:
+    bad = {k: row[k] for k in ("loss", "grad_norm") if k in row and not np.isfinite(row[k])}
+    if bad:
+        ids = [str(x) for x in batch.get("scenario_id", [])]
+        raise NonFiniteError(
+            f"train step {step}: non-finite {', '.join(f'{k} {v}' for k, v in bad.items())} on "
+            f"the batch of scenarios {ids}; training stops here and no checkpoint holds this "
+            "step (lower train.lr, or check these scenes and llm.weights)")
+
+
 def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = None,
         info: DistInfo | None = None, resume: str | Path | None = None, progress: bool = True,
         echo=print) -> dict:
     """The epoch loop. The schedule is set per epoch; checkpoints `last` (every epoch and every
-    train.ckpt_every_steps) and the best train.keep_best by validation minADE6.
+    train.ckpt_every_steps; the one before is kept as `prev`) and the best train.keep_best by
+    validation minADE6.
 
     train_loader / val_loader: pmcore.batching.BatchLoader (or anything with `.epoch(e)`).
+    resume: "latest" (the newest intact checkpoint of <out>/checkpoints) or a checkpoint path
+    (then the others of its folder if it is damaged); the log is cut back to the restored step.
+    A non-finite loss, gradient norm or validation metric raises NonFiniteError before it is
+    logged or checkpointed.
     Returns {"step", "epoch", "history": [eval rows], "best": path or None}.
     """
     info = info or DistInfo()
@@ -200,16 +233,24 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
     best = BestK(out / "checkpoints", tc.keep_best) if out is not None and info.main else None
     step, start_epoch, skip = 0, 0, 0
     if resume is not None:
-        side = restore_checkpoint(resume, model, opt)
-        step = int(side.get("step", 0))
-        start_epoch, skip = int(side.get("epoch", 0)), int(side.get("batch_in_epoch", 0))
-        echo(f"resumed from {resume} at step {step}, epoch {start_epoch}, batch {skip}")
+        candidates = _resume_list(resume, out)
+        if candidates:
+            used, side = restore_newest(candidates, model, opt)
+            step = int(side.get("step", 0))
+            start_epoch, skip = int(side.get("epoch", 0)), int(side.get("batch_in_epoch", 0))
+            echo(f"resumed from {used} at step {step}, epoch {start_epoch}, batch {skip}")
+        else:
+            echo(f"--resume: no checkpoint in {out / 'checkpoints'}; starting at step 0")
+        if log.path is not None:
+            dropped = truncate_log(log.path, step)
+            if dropped:
+                echo(f"dropped {dropped} log rows after step {step} from {log.path}")
 
     def meta(epoch, pos):
         return {"step": step, "epoch": epoch, "batch_in_epoch": pos, "data_seed": tc.seed,
                 "world": info.world}
 
-    history, done = [], False
+    history, done, epoch = [], False, start_epoch
     for epoch in range(start_epoch, tc.epochs):
         lr = lr_at_epoch(tc, epoch)
         set_lr(opt, lr)
@@ -226,6 +267,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
                 continue
             row = train_step(runner, opt, batch, cfg, info)
             step += 1
+            _check_step(step, row, batch)
             if bar is not None:
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
             if step % max(tc.log_every, 1) == 0 or step == 1:
@@ -233,7 +275,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
                            "time_s": time.perf_counter() - t0})
             if info.main and out is not None and tc.ckpt_every_steps and \
                     step % tc.ckpt_every_steps == 0:
-                save_checkpoint(out / "checkpoints" / "last", model, opt, meta(epoch, pos))
+                save_last(out / "checkpoints", model, opt, meta(epoch, pos))
             if tc.max_steps and step >= tc.max_steps:
                 done = True
                 break
@@ -245,6 +287,10 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
         every = tc.eval_every_epochs
         if val_loader is not None and ((every and (epoch + 1) % every == 0) or last_epoch):
             metrics = evaluate(model, val_loader.epoch(0), cfg, info)
+            bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
+            if bad:
+                raise NonFiniteError(f"validation after train step {step}: non-finite {bad}; "
+                                     "training stops here and no best checkpoint holds this step")
             row = {"step": step, "epoch": epoch, **metrics}
             history.append(row)
             log.write(row)
@@ -255,8 +301,8 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
                               {**meta(next_epoch, finished if next_epoch == epoch else 0),
                                "metrics": metrics})
         if info.main and out is not None:
-            save_checkpoint(out / "checkpoints" / "last", model, opt,
-                            meta(next_epoch, finished if next_epoch == epoch else 0))
+            save_last(out / "checkpoints", model, opt,
+                      meta(next_epoch, finished if next_epoch == epoch else 0))
         if done:
             break
     if info.main and out is not None and log.path is not None and log.path.exists():
