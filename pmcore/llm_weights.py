@@ -129,7 +129,9 @@ _CONVERT = "make one with `parity convert pangu --hf DIR --layers L --out FILE`"
 def _sniff(path: Path) -> str:
     """What a file that safetensors cannot open looks like, from its first bytes."""
     with open(path, "rb") as f:
-        head = f.read(8)
+        head = f.read(9)
+    if head[8:9] == b"{" and int.from_bytes(head[:8], "little") < 1 << 30:
+        return "a safetensors header, but the file is truncated or damaged: convert it again"
     if head[:1] == b"\x80":
         return "a Python pickle (e.g. a torch .bin/.pt file)"
     if head[:2] == b"PK":

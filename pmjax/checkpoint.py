@@ -14,7 +14,8 @@ save, `<dir>/manifests/<last|best>/<step>.json` records the sha256 of every file
 any orbax error into a CheckpointError that names the step and, when the checkpoint's config
 differs from the run's in the model or llm sections, the keys that differ, and refuses a state
 holding NaN or infinity. `restore_newest` tries the steps newest first and restores the first
-intact one, with a one-line warning for each one skipped.
+intact one, with a one-line warning for each damaged one skipped (a checkpoint of another
+model, CheckpointMisfit, is an error at once).
 """
 
 from __future__ import annotations
@@ -35,11 +36,15 @@ from pmcore.rundir import write_atomic
 from pmjax.layers import Frozen
 from pmjax.train import replicate
 
-__all__ = ["CheckpointError", "Checkpointer", "has_checkpoint"]
+__all__ = ["CheckpointError", "CheckpointMisfit", "Checkpointer", "has_checkpoint"]
 
 
 class CheckpointError(UserError, RuntimeError):
     """A checkpoint that cannot be restored into this run."""
+
+
+class CheckpointMisfit(CheckpointError):
+    """An intact checkpoint of another model (config, LLM block): no other step is tried."""
 
 
 def _split(state):
@@ -65,6 +70,11 @@ def _sha256(path: Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def _shapes(tree) -> dict[str, list[int]]:
+    return {jax.tree_util.keystr(p): [int(n) for n in getattr(v, "shape", np.shape(v))]
+            for p, v in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
 def _config_diff(saved: dict, cfg) -> list[str]:
@@ -101,14 +111,16 @@ class Checkpointer:
     def _manifest(self, best: bool, step: int) -> Path:
         return self.directory / "manifests" / ("best" if best else "last") / f"{step}.json"
 
-    def _write_manifest(self, best: bool, step: int) -> None:
-        """The sha256 of every file of a saved step; manifests of deleted steps are removed."""
+    def _write_manifest(self, best: bool, step: int, shapes: dict) -> None:
+        """The sha256 of every file of a saved step and the shape of every state array;
+        manifests of deleted steps are removed."""
         root = Path(str(self._manager(best).directory)) / str(step)
         sums = {p.relative_to(root).as_posix(): _sha256(p)
                 for p in sorted(root.rglob("*")) if p.is_file()}
         path = self._manifest(best, step)
         path.parent.mkdir(parents=True, exist_ok=True)
-        write_atomic(path, json.dumps({"step": step, "files": sums}, indent=0))
+        write_atomic(path, json.dumps({"step": step, "files": sums, "shapes": shapes},
+                                      indent=0))
         keep = {str(s) for s in self._manager(best).all_steps()}
         for old in path.parent.glob("*.json"):
             if old.stem not in keep:
@@ -132,6 +144,12 @@ class Checkpointer:
                 raise CheckpointError(f"{root}: {rel} is damaged (its sha256 differs from the "
                                       "one recorded at save)")
         return True
+
+    def _saved_shapes(self, step: int, best: bool) -> dict | None:
+        try:
+            return json.loads(self._manifest(best, step).read_text()).get("shapes")
+        except (OSError, json.JSONDecodeError, AttributeError):
+            return None
 
     def _meta(self, trainer, step, epoch, batch_in_epoch, extra):
         model = nnx.merge(trainer.graphdef, trainer.state)[0]
@@ -161,7 +179,7 @@ class Checkpointer:
         mngr.save(step, args=args, metrics=dict(metrics) if best else None, force=True)
         mngr.wait_until_finished()
         if jax.process_index() == 0:
-            self._write_manifest(best, step)
+            self._write_manifest(best, step, _shapes(tree))
         return step
 
     def latest_step(self) -> int | None:
@@ -210,6 +228,8 @@ class Checkpointer:
         for n, (best, step) in enumerate(order):
             try:
                 meta = self.restore(trainer, step, best=best)
+            except CheckpointMisfit:
+                raise
             except CheckpointError as e:
                 first = first or e
                 nxt = order[n + 1] if n + 1 < len(order) else None
@@ -232,23 +252,36 @@ class Checkpointer:
         meta = self.read_meta(step, best)
         model = nnx.merge(trainer.graphdef, trainer.state)[0]
         if meta.get("llm_identity", "") != model.llm_identity:
-            raise CheckpointError(
+            raise CheckpointMisfit(
                 f"{where}: trained with LLM block "
                 f"{meta.get('llm_identity')!r}, this model has {model.llm_identity!r} "
                 "(pass the llm.weights it was trained with)")
         frozen, rest = _split(trainer.state)
         target = jax.tree.map(ocp.utils.to_shape_dtype_struct, rest.to_pure_dict())
+
+        def misfit(detail: str) -> CheckpointError:
+            diff = _config_diff(meta.get("config", {}), trainer.cfg)
+            if diff:
+                return CheckpointMisfit(
+                    f"{where} does not fit this model: its config differs in "
+                    f"{'; '.join(diff[:6])}{' ...' if len(diff) > 6 else ''}; pass the "
+                    "--config (and --set) it was trained with")
+            return CheckpointError(f"{where}: cannot restore its state ({detail})")
+
+        saved = self._saved_shapes(step, best)
+        if saved is not None:  # checked before orbax reads anything
+            want = _shapes(target)
+            bad = sorted(k for k in set(saved) | set(want) if saved.get(k) != want.get(k))
+            if bad:
+                raise misfit(f"{len(bad)} arrays differ, e.g. {bad[0]}: checkpoint "
+                             f"{saved.get(bad[0])}, model {want.get(bad[0])}")
         try:
             got = mngr.restore(step, args=ocp.args.Composite(
                 state=ocp.args.StandardRestore(target)))["state"]
         except Exception as e:  # noqa: BLE001 - orbax / tensorstore raise many kinds
-            diff = _config_diff(meta.get("config", {}), trainer.cfg)
-            if diff:
-                raise CheckpointError(
-                    f"{where} does not fit this model: its config differs in "
-                    f"{'; '.join(diff[:6])}{' ...' if len(diff) > 6 else ''}; pass the "
-                    "--config (and --set) it was trained with") from None
             text = str(e).splitlines()[0] if str(e) else ""
+            if _config_diff(meta.get("config", {}), trainer.cfg):
+                raise misfit(text) from None
             raise CheckpointError(f"{where}: cannot restore its state ({type(e).__name__}: "
                                   f"{text[:300]})") from None
         if jax.process_count() == 1:

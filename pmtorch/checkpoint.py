@@ -30,7 +30,7 @@ from safetensors.torch import load_file, save_file
 from pmcore.config import config_to_dict
 from pmcore.errors import UserError, first_nonfinite
 
-__all__ = ["CheckpointError", "FORMAT", "save_checkpoint", "restore_checkpoint", "BestK",
+__all__ = ["CheckpointError", "CheckpointMisfit", "FORMAT", "save_checkpoint", "restore_checkpoint", "BestK",
            "model_state", "copy_checkpoint", "save_last", "resume_candidates",
            "restore_newest"]
 
@@ -39,6 +39,11 @@ FORMAT = "pmtorch-ckpt-v1"
 
 class CheckpointError(UserError, ValueError):
     """A checkpoint that does not fit the model or the format."""
+
+
+class CheckpointMisfit(CheckpointError):
+    """An intact checkpoint of another model (keys, shapes, LLM weights): restore_newest tries
+    no other one."""
 
 
 def _paths(path) -> tuple[Path, Path]:
@@ -157,9 +162,9 @@ def resume_candidates(directory: str | Path) -> list[Path]:
 
 def restore_newest(candidates, model, optimizer=None, restore_rng: bool = True, warn=None
                    ) -> tuple[Path, dict]:
-    """(path, sidecar) of the first of `candidates` that restores; each one skipped is
-    reported through `warn` (default: one line on stderr). Raises the first one's error when
-    none restores."""
+    """(path, sidecar) of the first of `candidates` that restores; each damaged one skipped is
+    reported through `warn` (default: one line on stderr). A CheckpointMisfit (another model)
+    is raised at once; the first one's error when none restores."""
     warn = warn or (lambda text: print(f"pmtorch: warning: {text}", file=sys.stderr))
     candidates = list(candidates)
     if not candidates:
@@ -168,6 +173,8 @@ def restore_newest(candidates, model, optimizer=None, restore_rng: bool = True, 
     for n, path in enumerate(candidates):
         try:
             return path, restore_checkpoint(path, model, optimizer, restore_rng)
+        except CheckpointMisfit:
+            raise
         except CheckpointError as e:
             first = first or e
             nxt = candidates[n + 1] if n + 1 < len(candidates) else None
@@ -186,7 +193,7 @@ def restore_checkpoint(path: str | Path, model, optimizer=None, restore_rng: boo
         raise CheckpointError(f"{jpath}: format {side.get('format')!r}, expected {FORMAT!r}")
     m = _unwrap(model)
     if side.get("llm_sha256", "") != m.llm_sha256:
-        raise CheckpointError(
+        raise CheckpointMisfit(
             f"{jpath}: trained with LLM weights {side.get('llm_sha256')!r}, the model has "
             f"{m.llm_sha256!r} (pass the same --set llm.weights=FILE)")
     want_sha = side.get("safetensors_sha256")
@@ -206,11 +213,11 @@ def restore_checkpoint(path: str | Path, model, optimizer=None, restore_rng: boo
     want = model_state(m)
     missing, extra = sorted(set(want) - set(ms)), sorted(set(ms) - set(want))
     if missing or extra:
-        raise CheckpointError(f"{spath}: in model but not in checkpoint {missing}; in "
+        raise CheckpointMisfit(f"{spath}: in model but not in checkpoint {missing}; in "
                               f"checkpoint but not in model {extra}")
     for k, v in want.items():
         if tuple(v.shape) != tuple(ms[k].shape):
-            raise CheckpointError(f"{spath}: {k} has shape {tuple(ms[k].shape)}, model "
+            raise CheckpointMisfit(f"{spath}: {k} has shape {tuple(ms[k].shape)}, model "
                                   f"expects {tuple(v.shape)}")
     m.load_state_dict(ms, strict=False)
     if optimizer is not None and side.get("optimizer_groups"):  # absent: a weights-only file
