@@ -246,7 +246,13 @@ class LLMConfig:
       bias: biases on q/k/v/o projections (Pangu: true; LLaMA: false).
       rms_eps: RMSNorm epsilon (Pangu 1e-5, LLaMA 1e-6).
       num_source_layers: layers of the source model (layer indices must be below this).
-      pack_tokens: compute only valid tokens (packed) instead of the padded grid.
+      pack_tokens: the frozen block computes only the real tokens (packed) instead of the
+        padded (B, S) grid: the same outputs, loss and gradients on every real token within the
+        parity tolerances (tests/test_pack_tokens.py), 1.4x the train step on batches whose
+        grid is 40 % padding (docs/PERFORMANCE.md). The padded rows of the memory differ
+        (nothing reads them: they are masked as keys). Default true; false is the padded grid,
+        which reproduces upstream's padded rows too (the narrow `tiny` and `demo` presets use
+        it: their block is too small for packing to earn its extra compile time).
     """
 
     kind: str = "pangu"
@@ -262,7 +268,7 @@ class LLMConfig:
     bias: bool = True
     rms_eps: float = 1e-5
     num_source_layers: int = 26
-    pack_tokens: bool = False
+    pack_tokens: bool = True
 
     def __post_init__(self):
         _require("llm", self, "positive", "hidden_size", "intermediate_size", "num_heads",

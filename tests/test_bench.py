@@ -678,25 +678,3 @@ def test_jax_run_bench_tiny():
     # in-process after other tests: JAX is initialised, so only the malloc part can apply
     assert r["cpu_async_dispatch"].startswith(("off (tuned)", "on (")), r["cpu_async_dispatch"]
     assert r["malloc"].startswith(("tuned", "off", "skipped", "partial")), r["malloc"]
-
-
-@pytest.mark.slow  # XLA compiles
-def test_jax_model_pack_tokens_same_outputs():
-    """llm.pack_tokens = true in pmjax.llm.LLMStack: the whole model's outputs are unchanged."""
-    import jax.numpy as jnp
-
-    from pmcore.contract import frame, model_arrays
-    from pmjax.model import build_model
-
-    f = {k: jnp.asarray(v) for k, v in frame(model_arrays(pb.wide_batch(_tiny(SMALL), 3)), 0).items()}
-    outs = []
-    for pack in (False, True):
-        model = build_model(_tiny(SMALL, pack_tokens=pack), seed=0)
-        assert model.llm.pack_tokens is pack
-        outs.append(model(f, None)[0])
-    for k in ("y_hat", "pi"):
-        assert np.abs(np.asarray(outs[0][k] - outs[1][k])).max() < 1e-5, k
-    # other agents: the real ones only (padded slots differ, and no loss or metric reads them)
-    real = np.asarray(f["x_key_valid"][:, 1:])
-    d = np.abs(np.asarray(outs[0]["y_hat_others"] - outs[1]["y_hat_others"]))[real]
-    assert d.max() < 1e-5

@@ -263,25 +263,6 @@ def test_bfloat16_llm_block_close_to_float32():
     assert 0 < rel < 2e-2, rel
 
 
-def test_pack_tokens_same_outputs_and_gradients():
-    """llm.pack_tokens computes only real tokens; outputs and trainable gradients are those of
-    the padded grid."""
-    from pmtorch.loss import clip_loss
-    cfgs = [tiny(*NO_DROP), tiny(*NO_DROP, "llm.pack_tokens=true")]
-    b = fake_batch(cfgs[0], B=2, N=5, M=7, n_valid=[5, 2], m_valid=[7, 3], seed=4)
-    res = []
-    for cfg in cfgs:
-        model = quiet_build(cfg).train()
-        loss, _, out = clip_loss(model, b, cfg)
-        loss.backward()
-        res.append((loss, out, {n: p.grad for n, p in model.named_parameters() if p.requires_grad}))
-    (l0, o0, g0), (l1, o1, g1) = res
-    torch.testing.assert_close(l0, l1, atol=1e-5, rtol=1e-5)
-    torch.testing.assert_close(o0["y_hat"], o1["y_hat"], atol=1e-5, rtol=1e-5)
-    for k in g0:
-        torch.testing.assert_close(g0[k], g1[k], atol=1e-5, rtol=1e-4, msg=k)
-
-
 @pytest.mark.parametrize("bucketed", [False, True])
 def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats(monkeypatch, bucketed):
     """model.pack_encoders (the default) runs the agent encoder on the valid agents' rows only,
