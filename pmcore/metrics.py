@@ -59,8 +59,9 @@ def min_fde(pred, gt, scores, k: int | None = None) -> np.ndarray:
 def miss_rate(pred, gt, scores, threshold: float = 2.0, k: int | None = None) -> np.ndarray:
     """(B,) 1.0 where every considered mode's endpoint error exceeds `threshold` (m), else 0.0.
 
-    k=None: all K modes (upstream); k: the top-k modes by score (official AV2 MR@k)."""
-    return (min_fde(pred, gt, scores, k) > threshold).astype(np.float64)
+    k=None: all K modes (upstream); k: the top-k modes by score (official AV2 MR@k). A
+    non-finite endpoint error (a NaN prediction) is a miss, never a hit."""
+    return (~(min_fde(pred, gt, scores, k) <= threshold)).astype(np.float64)
 
 
 def brier_min_fde(pred, gt, logits, k: int | None = None, probs=None) -> np.ndarray:

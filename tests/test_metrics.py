@@ -111,3 +111,14 @@ def test_bad_shapes_are_rejected(data):
     pred, gt, logits = data
     with pytest.raises(ValueError, match=r"\(B, K, F, 2\)"):
         min_ade(pred[:, :, :10], gt, logits, 6)
+
+
+def test_nan_prediction_is_a_miss(data):
+    """A scene whose modes are NaN misses (it must never count as a hit in MR)."""
+    pred, gt, logits = data
+    bad = pred.copy()
+    bad[0] = np.nan
+    good = miss_rate(pred, gt, logits, 2.0)
+    got = miss_rate(bad, gt, logits, 2.0)
+    assert got[0] == 1.0
+    np.testing.assert_array_equal(got[1:], good[1:])
