@@ -20,14 +20,15 @@ __all__ = ["RMSNorm", "SwiGLU", "DecoderLayer", "LLMStack", "load_llm_tensors"]
 
 
 class RMSNorm(nnx.Module):
-    """y = scale * x * rsqrt(mean(x^2) + eps), statistics in float32. Leaf `scale` (Frozen)."""
+    """y = scale * x * rsqrt(mean(x^2) + eps), statistics in float32 (float64 inputs: float64).
+    Leaf `scale` (Frozen)."""
 
     def __init__(self, dim: int, eps: float):
         self.scale = Frozen(jnp.asarray(np.ones((dim,), np.float32)))
         self.eps = eps
 
     def __call__(self, x):
-        x32 = x.astype(jnp.float32)
+        x32 = x.astype(jnp.promote_types(x.dtype, jnp.float32))
         xn = x32 * jax.lax.rsqrt(jnp.mean(jnp.square(x32), axis=-1, keepdims=True) + self.eps)
         return self.scale[...].astype(x.dtype) * xn.astype(x.dtype)
 
@@ -71,7 +72,8 @@ class LLMStack(nnx.Module):
     """The layers in `cfg.layers` order, then the unit-weight RMSNorm `norm`.
 
     Arrays start at zero (unit norms); load real or random values with `load_llm_tensors`.
-    `compute_dtype` bfloat16 casts activations and weights for the layers; output is float32.
+    `compute_dtype` bfloat16 casts activations and weights for the layers; output is float32
+    (float64 for float64 inputs and arrays, as `parity check --precision float64` runs it).
     With llm.pack_tokens only the real tokens are computed (pmjax.packing.fast_llm; padded rows
     come out zero).
     """
@@ -104,7 +106,7 @@ class LLMStack(nnx.Module):
     def padded(self, x, kv_valid=None, taps: dict | None = None, n_query: int | None = None):
         """The layers on the padded (B, S) grid, whatever llm.pack_tokens says (the reference
         the fast forward is tested against)."""
-        low = self
+        low, out = self, jnp.promote_types(x.dtype, jnp.float32)
         if self.compute_dtype == "bfloat16":
             graphdef, state = nnx.split(self)
             low = nnx.merge(graphdef, jax.tree.map(lambda a: a.astype(jnp.bfloat16), state))
@@ -113,10 +115,10 @@ class LLMStack(nnx.Module):
         for j, layer in enumerate(low.layers):
             x = layer(x, kv_valid=kv_valid, n_query=n_query if j == last else None)
             if taps is not None:
-                taps[f"llm.layers.{j}"] = x.astype(jnp.float32)
+                taps[f"llm.layers.{j}"] = x.astype(out)
         if n_query is not None:
             x = jnp.concatenate([x, jnp.zeros((x.shape[0], S - n_query, x.shape[2]), x.dtype)], 1)
-        return low.norm(x.astype(jnp.float32)).astype(jnp.float32)
+        return low.norm(x.astype(out)).astype(out)
 
 
 def _freeze_all(module: nnx.Module) -> None:

@@ -53,7 +53,7 @@ def warmup_epochs(t: TrainConfig) -> int:
 def lr_at_epoch(t: TrainConfig, epoch):
     """WarmupCosLR stepped per epoch: lr (e+1)/w for e < w, then min_lr + cosine to epochs."""
     w = warmup_epochs(t)
-    e = jnp.asarray(epoch, jnp.float32)
+    e = jnp.asarray(epoch, jnp.result_type(float))   # float32; float64 under jax.enable_x64
     warm = t.lr * (e + 1.0) / max(w, 1)
     span = max(t.epochs - w, 1)
     cos = t.min_lr + 0.5 * (t.lr - t.min_lr) * (1.0 + jnp.cos(jnp.pi * (e - w) / span))

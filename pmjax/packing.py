@@ -108,21 +108,27 @@ def _tensors(layer) -> dict:
     return w
 
 
+def _acc(dtype):
+    """The accumulation and residual dtype of compute dtype `dtype`: float32 for bfloat16 and
+    float32, float64 for float64 (parity check --precision float64)."""
+    return jnp.promote_types(dtype, jnp.float32)
+
+
 def _dot(x, w, name, dtype):
     """The forward product of x (..., in) with w[name] plus its bias, float32: by the (out, in)
     copy w[name + "_t"] where there is one (both operands contracted on their minor axis)."""
     xt, b = x.astype(dtype), w.get(name + "b")
     if name + "_t" in w:
         y = jnp.einsum("...i,oi->...o", xt, w[name + "_t"].astype(dtype),
-                       preferred_element_type=jnp.float32)
+                       preferred_element_type=_acc(dtype))
     else:
         y = jnp.einsum("...i,io->...o", xt, w[name].astype(dtype),
-                       preferred_element_type=jnp.float32)
-    return y if b is None else y + b.astype(jnp.float32)
+                       preferred_element_type=_acc(dtype))
+    return y if b is None else y + b.astype(_acc(dtype))
 
 
 def _rms(x, w, eps):
-    return w.astype(jnp.float32) * (x * jax.lax.rsqrt(jnp.mean(x * x, -1, keepdims=True) + eps))
+    return w.astype(x.dtype) * (x * jax.lax.rsqrt(jnp.mean(x * x, -1, keepdims=True) + eps))
 
 
 def _scene_attention(q, k, v, allowed, dtype):
@@ -130,14 +136,14 @@ def _scene_attention(q, k, v, allowed, dtype):
     (B, Hkv, r, Lq, S) bool -> (B, Lq, Hq*Dh) float32. Rows with no allowed key give zero."""
     B, Lq, Hkv, r, Dh = q.shape
     s = jnp.einsum("bqgrd,bkgd->bgrqk", q.astype(dtype), k.astype(dtype),
-                   preferred_element_type=jnp.float32) * Dh ** -0.5             # (B, Hkv, r, Lq, S)
+                   preferred_element_type=_acc(dtype)) * Dh ** -0.5             # (B, Hkv, r, Lq, S)
     s = jnp.where(allowed, s, -jnp.inf)
     smax = jnp.max(s, -1, keepdims=True)
     e = jnp.where(allowed, jnp.exp(s - jnp.where(jnp.isfinite(smax), smax, 0.0)), 0.0)
     den = jnp.sum(e, -1, keepdims=True)
     p = e / jnp.where(den > 0, den, 1.0)                                        # empty rows -> 0
     return jnp.einsum("bgrqk,bkgd->bqgrd", p.astype(dtype), v.astype(dtype),
-                      preferred_element_type=jnp.float32).reshape(B, Lq, Hkv * r * Dh)
+                      preferred_element_type=_acc(dtype)).reshape(B, Lq, Hkv * r * Dh)
 
 
 def _mlp_res(h, w, eps, dtype):
@@ -229,7 +235,7 @@ def _packed(T, static, x, index, dest, kv_valid, weights, norm):
     slots = dest.reshape(B, S)
     grid = lambda a: _to_grid(a, slots, T)
     rows = lambda a: _pad_rows(a, B * S)
-    h = _to_rows(x.astype(jnp.float32), idx)                                   # (T, H)
+    h = _to_rows(x.astype(_acc(dtype)), idx)                                   # (T, H)
     res = []
     last = len(weights) - 1
     for j, w in enumerate(weights):
@@ -260,7 +266,7 @@ def _packed(T, static, x, index, dest, kv_valid, weights, norm):
 def _dot_t(dy, w, dtype):
     """The input gradient of `_dot(x, w, ...)`: dy (..., out) w^T -> (..., in), float32."""
     return jnp.einsum("...o,io->...i", dy.astype(dtype), w.astype(dtype),
-                      preferred_element_type=jnp.float32)
+                      preferred_element_type=_acc(dtype))
 
 
 def _rms_t(x, w, eps, dy):
@@ -360,7 +366,8 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
     B, S, _ = x.shape
     if kv_valid is None:
         kv_valid = jnp.ones((B, S), bool)
-    dtype = jnp.bfloat16 if stack.compute_dtype == "bfloat16" else jnp.float32
+    dtype = (jnp.bfloat16 if stack.compute_dtype == "bfloat16"
+             else jnp.promote_types(x.dtype, jnp.float32))            # float64 in a float64 check
     weights = [_tensors(layer) for layer in stack.layers]
     a = stack.layers[0].self_attn
     heads = (a.num_heads, a.num_kv_heads, a.head_dim)
@@ -368,19 +375,19 @@ def fast_llm(stack, x, kv_valid=None, pack_tokens: bool = True, taps: dict | Non
     norm = stack.norm.scale[...]
     if not pack_tokens:
         allowed = kv_valid[:, None, None, None, :]
-        h = _layers(x.astype(jnp.float32), weights, eps, heads, allowed, dtype, taps, lambda v: v,
+        h = _layers(x.astype(_acc(dtype)), weights, eps, heads, allowed, dtype, taps, lambda v: v,
                     n_query=n_query)
         return _pad_queries(_rms(h, norm, eps), S)
     index, dest = _plan(kv_valid)
     static = (eps, heads, dtype, n_query)
     if taps is not None:
-        out, res = _packed(B * S, static, x.astype(jnp.float32), index, dest, kv_valid, weights,
+        out, res = _packed(B * S, static, x.astype(_acc(dtype)), index, dest, kv_valid, weights,
                            norm)
         taps.update(_packed_taps(res, dest.reshape(B, S), kv_valid, n_query, len(weights)))
         return out
     sizes = pack_sizes(B * S)
     branch = jnp.searchsorted(jnp.asarray(sizes), jnp.sum(kv_valid))           # first size >= count
-    return _switch(sizes, static, branch, x.astype(jnp.float32), index, dest, kv_valid, weights,
+    return _switch(sizes, static, branch, x.astype(_acc(dtype)), index, dest, kv_valid, weights,
                    norm)
 
 

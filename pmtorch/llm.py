@@ -22,7 +22,8 @@ __all__ = ["RMSNorm", "SwiGLU", "DecoderLayer", "LLMStack"]
 
 
 class RMSNorm(nn.Module):
-    """weight * (x * rsqrt(mean(x^2) + eps)), statistics in float32, cast back before weight."""
+    """weight * (x * rsqrt(mean(x^2) + eps)), statistics in float32 (float64 inputs: float64),
+    cast back before weight."""
 
     def __init__(self, dim: int, eps: float):
         super().__init__()
@@ -30,7 +31,7 @@ class RMSNorm(nn.Module):
         self.eps = eps
 
     def forward(self, x):
-        x32 = x.float()
+        x32 = x if x.dtype == torch.float64 else x.float()
         xn = x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + self.eps)
         return self.weight * xn.to(x.dtype)
 

@@ -170,7 +170,7 @@ def cast_weights(stack, dtype: torch.dtype, device: torch.device | None = None) 
     forward-only ones around the parameters themselves (no copy of the plain weight)."""
     device = device or stack.norm.weight.device
     packed = prepack_available(device, dtype)
-    if dtype == torch.float32 and not packed:
+    if dtype in (torch.float32, torch.float64) and not packed:   # float64: a parity check
         return [_layer_tensors(layer) for layer in stack.layers]
     cache = stack.__dict__.setdefault("_cast_cache", {})
     key = (dtype, packed, tuple((p.data_ptr(), p._version) for p in stack.parameters()))
@@ -196,8 +196,14 @@ def _layer_tensors(layer) -> dict:
             "gate": m.gate_proj.weight, "up": m.up_proj.weight, "down": m.down_proj.weight}
 
 
+def _acc(dtype: torch.dtype) -> torch.dtype:
+    """The accumulation and residual dtype of compute dtype `dtype`: float32 for bfloat16 and
+    float32, float64 for float64 (parity check --precision float64)."""
+    return torch.float64 if dtype == torch.float64 else torch.float32
+
+
 def _rms(x: torch.Tensor, w: torch.Tensor, eps: float) -> torch.Tensor:
-    x32 = x.float()
+    x32 = x if x.dtype == torch.float64 else x.float()
     return w * (x32 * torch.rsqrt(x32.pow(2).mean(-1, keepdim=True) + eps))
 
 
@@ -216,7 +222,7 @@ def _attention(h, w, cfg, allowed, dtype):
 def _scene_attention(q, k, v, allowed, dtype):
     """q (B, S, Hkv, r, Dh), k, v (B, S, Hkv, Dh), allowed (B, 1, 1, 1, S) -> (B, S, Hq*Dh)."""
     B, S, Hkv, r, Dh = q.shape
-    s = torch.einsum("bqgrd,bkgd->bgrqk", q, k).float() * Dh ** -0.5         # (B, Hkv, r, S, S)
+    s = torch.einsum("bqgrd,bkgd->bgrqk", q, k).to(_acc(dtype)) * Dh ** -0.5  # (B, Hkv, r, S, S)
     s = s.masked_fill(~allowed, float("-inf"))
     p = torch.softmax(s, dim=-1).nan_to_num(0.0).to(dtype)                  # empty rows -> 0
     return torch.einsum("bgrqk,bkgd->bqgrd", p, v).reshape(B, S, Hkv * r * Dh)
@@ -264,23 +270,24 @@ def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_
     then only the agent tokens are read.
     """
     cfg = stack.cfg
-    dtype = torch.bfloat16 if cfg.compute_dtype == "bfloat16" else torch.float32
+    dtype = torch.bfloat16 if cfg.compute_dtype == "bfloat16" else _acc(x.dtype)
+    acc = _acc(dtype)
     B, S, _ = x.shape
     if kv_valid is None:
         kv_valid = torch.ones(B, S, dtype=torch.bool, device=x.device)
     weights = cast_weights(stack, dtype, x.device)
     with torch.autocast(x.device.type, enabled=False):
         if not pack_tokens:
-            h = x.float()
+            h = x.to(acc)
             allowed = kv_valid[:, None, None, None, :]                        # (B, 1, 1, 1, S)
             for j, w in enumerate(weights):
-                h = _layer(h, w, cfg, allowed, dtype).float()
+                h = _layer(h, w, cfg, allowed, dtype).to(acc)
                 if taps is not None:
                     taps[f"llm.layers.{j}"] = h
             return _rms(h, stack.norm.weight, cfg.rms_eps)
         index, _ = pack_plan(kv_valid)
         rows = Rows(index, B * S, bucketed_rows(x.device))
-        h = pack(x.float(), rows.gather)                                      # (T, H)
+        h = pack(x.to(acc), rows.gather)                                      # (T, H)
         out, queries = rows, None
         for j, w in enumerate(weights):
             if query_valid is not None and j == len(weights) - 1:
@@ -288,7 +295,7 @@ def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None, pack_
                 picks = picks.nonzero().squeeze(1)                            # (Tq,)
                 queries = rows.subset(picks)
                 out = queries[1]
-            h = _packed_layer(h, w, cfg, kv_valid, rows, queries, dtype).float()
+            h = _packed_layer(h, w, cfg, kv_valid, rows, queries, dtype).to(acc)
             if taps is not None:
                 taps[f"llm.layers.{j}"] = unpack(h, out.scatter, B, S)
         return unpack(_rms(h, stack.norm.weight, cfg.rms_eps), out.scatter, B, S)
