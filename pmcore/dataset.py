@@ -44,8 +44,12 @@ def _pair_diff(x: np.ndarray, valid: np.ndarray) -> np.ndarray:
     return out
 
 
-def subscene(scenario: dict, cfg: DataConfig, s: int, with_targets: bool) -> dict:
-    """Sub-scene with split point s: arrays (N, ...) / (M, ...) of one frame, no padding."""
+def subscene(scenario: dict, cfg: DataConfig, s: int, with_targets: bool,
+             return_agents: bool = False):
+    """Sub-scene with split point s: arrays (N, ...) / (M, ...) of one frame, no padding.
+
+    return_agents: also return the (N,) int64 scenario actor indices of its agents (focal first).
+    """
     T, F = cfg.history_steps, cfg.future_steps
     cur = s - 1
     pos_all = scenario["x_positions"]                        # (A, S, 2)
@@ -119,7 +123,7 @@ def subscene(scenario: dict, cfg: DataConfig, s: int, with_targets: bool) -> dic
         tv = type_ok[:, None] & hv[:, T - 1:T] & valid[:, T:]  # (N, F)
         out["target"] = np.where(tv[..., None], pos[:, T:] - ctr[:, None], 0).astype(np.float32)
         out["target_valid"] = tv
-    return out
+    return (out, idx.astype(np.int64)) if return_agents else out
 
 
 def _stack(frames: list[dict], name: str) -> np.ndarray:

@@ -34,6 +34,7 @@ from pmcore.errors import UserError
 
 __all__ = [
     "ScenarioError", "IngestReport", "load_scenario", "ingest_scenario", "scenario_paths",
+    "map_lanes", "MAX_ABS_POSITION", "MAX_SPEED",
     "FINE_TYPES", "COMBINED_TYPE", "LANE_TYPES", "SPLITS", "TRACK_COLUMNS",
 ]
 
@@ -226,9 +227,17 @@ def _lanes(sid: str, map_path: Path, cfg: DataConfig, report: IngestReport) -> d
     _check_map_json(sid, map_path)
     try:
         am = ArgoverseStaticMap.from_json(map_path)
-        segments = am.get_scenario_lane_segments()
     except Exception as e:
         raise ScenarioError(sid, f"cannot read map {map_path}: {type(e).__name__}: {e}") from e
+    return map_lanes(sid, am, cfg, report, where=str(map_path))
+
+
+def map_lanes(sid: str, am: ArgoverseStaticMap, cfg: DataConfig, report: IngestReport,
+              where: str = "map") -> dict:
+    """lane_positions (L, P, 2) and lane_attr (L, 3) of every lane segment of a loaded map
+    (A.2 step 3; the online path uses it on the vehicle's local map)."""
+    segments = am.get_scenario_lane_segments()
+    map_path = where
     P = cfg.lane_points
     if not segments:
         return {"lane_positions": np.zeros((0, P, 2), np.float32),

@@ -6,6 +6,8 @@
     pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
     pmjax info    --config FILE [--set k=v]... [--json FILE]
     pmjax bench   (pmcore.bench.add_bench_arguments flags; pmjax.bench.run_bench)
+    pmjax stream  --config FILE [--set k=v]... [--ckpt DIR] --scenario DIR --out DIR
+                  (pmcore.replay.add_stream_arguments flags)
 
 --data: a preprocessed folder (pmcore preprocess; index.json with splits). --synthetic N:
 N synthetic AV2 scenes (plus N//4 val and test scenes) are written to <out>/data/raw and
@@ -74,6 +76,15 @@ def _parser() -> argparse.ArgumentParser:
     from pmcore.bench import add_bench_arguments
     add_bench_arguments(sub.add_parser(
         "bench", help="throughput, latency, compile time, LLM block rate (pmjax.bench)"))
+    from pmcore.replay import add_stream_arguments
+    st = sub.add_parser("stream", help="replay a raw AV2 scenario through the online path: "
+                        "per-step latency, predictions.jsonl, an animation (pmcore.replay)")
+    st.add_argument("--config", required=True, help="preset name or TOML file")
+    st.add_argument("--set", action="append", default=[], metavar="K=V",
+                    help="override section.key=value (repeatable)")
+    st.add_argument("--ckpt", help="checkpoint folder (default: the preset's seeded initial "
+                    "weights, untrained)")
+    add_stream_arguments(st)
     for s in sub.choices.values():
         if s.prog.split()[-1] != "info":
             s.add_argument("--compile-cache", metavar="DIR", default=None,
@@ -310,6 +321,23 @@ def train_ds_root(args, out: Path) -> Path:
     return out / "data" / "processed" if args.synthetic else Path(args.data)
 
 
+def _cmd_stream(args, cfg) -> int:
+    from pmcore.replay import check_scenario, run_stream
+    from pmjax.model import Forecaster, build_model
+
+    check_scenario(args.scenario)  # before the model is built
+    if args.ckpt:
+        trainer = _trainer(cfg, 1)
+        _restore(trainer, args)
+        model, weights = trainer.model, f"weights of checkpoint {args.ckpt}"
+    else:
+        model = build_model(cfg, seed=cfg.train.seed)
+        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
+                   f"{cfg.train.seed}), untrained")
+    run_stream(args, cfg, lambda: Forecaster(model), "pmjax stream", weights)
+    return 0
+
+
 def main(argv=None) -> int:
     """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
     return cli_main("pmjax", _main, argv)
@@ -330,10 +358,10 @@ def _main(argv) -> int:
         return bench_cli(args, run_bench)
     cfg = load_config(args.config, args.set)
     run = {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict,
-           "info": _cmd_info}[args.cmd]
+           "info": _cmd_info, "stream": _cmd_stream}[args.cmd]
     if args.cmd == "info":
         return run(args, cfg)
-    if args.cmd in ("eval", "predict"):
+    if args.cmd in ("eval", "predict") or (args.cmd == "stream" and args.ckpt):
         _ckpt_dir(args)  # no checkpoint: refused before anything is written into --out
     from pmjax.train import init_distributed
     init_distributed()  # before any JAX computation

@@ -243,25 +243,55 @@ def _forecast_steps(graphdef):
 class Forecaster:
     """Online use: `step(frame) -> outputs`, keeping the stream memory between calls.
 
-    frame: one sub-scene's arrays (pmcore.contract.frame of a batch, B may be 1). The first
-    call (and the first after `reset()`) runs without memory. Eval mode, jitted (one compile
-    per frame shape, plus one for the memory-less first frame), shared by every Forecaster of
-    the same model graph (the weights are an argument).
+    frame: one sub-scene's arrays (pmcore.contract.frame of a batch, B may be 1, or an
+    `OnlineFrame.arrays` of pmcore.online). The first call (and the first after `reset()`)
+    runs without memory. Eval mode, jitted (one compile per frame shape, plus one for the
+    memory-less first frame), shared by every Forecaster of the same model graph (the weights
+    are an argument). `forecast(online_frame) -> Prediction` is the same in global
+    coordinates. The twin of pmtorch.model.Forecaster (same methods and attributes).
     """
 
     def __init__(self, model: PanguMotion):
         self.graphdef, self.state = nnx.split(model)
-        self.memory = None
         self._first, self._next = _forecast_steps(self.graphdef)
+        self.reset()
 
     def reset(self) -> None:
+        """Forget the memory: the next frame starts a new stream."""
         self.memory = None
+        self.frames_seen = 0          # frames since the stream started (the memory's age)
+        self.last_timing: dict[str, float] = {}
+        self._last = None             # (focal_track_id, t) of the last forecast
 
     def step(self, frame: dict) -> dict:
+        """frame arrays (B, ...) -> outputs y_hat (B, K, F, 2), pi (B, K), y_hat_others
+        (B, N - 1, F, 2) as jax arrays; the memory moves on to this frame."""
         f = {k: jnp.asarray(v) for k, v in frame.items()
              if not isinstance(v, np.ndarray) or v.dtype.kind != "U"}
         if self.memory is None:
             out, self.memory = self._first(self.state, f)
         else:
             out, self.memory = self._next(self.state, f, self.memory)
+        self.frames_seen += 1
         return out
+
+    def forecast(self, frame) -> "Prediction":
+        """A pmcore.online.OnlineFrame -> its Prediction (global coordinates, float64).
+
+        The memory is reset first when pmcore.online.memory_break says it cannot carry (another
+        focal track, time not moving on). `last_timing`: model and to-global milliseconds.
+        """
+        import time
+
+        from pmcore.online import memory_break, to_prediction
+
+        if memory_break(self._last, frame) is not None:
+            self.reset()
+        t0 = time.perf_counter()
+        out = jax.device_get(self.step(frame.arrays))
+        t1 = time.perf_counter()
+        pred = to_prediction(frame, out)
+        self.last_timing = {"model": round((t1 - t0) * 1e3, 3),
+                            "global": round((time.perf_counter() - t1) * 1e3, 3)}
+        self._last = (frame.focal_track_id, frame.t)
+        return pred

@@ -6,18 +6,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pmcore.geometry import to_global  # noqa: F401  (the inverse of the focal frame)
 from pmcore.metrics import softmax
 
 __all__ = ["to_global", "write_submission"]
-
-
-def to_global(y_hat: np.ndarray, origin: np.ndarray, theta: np.ndarray) -> np.ndarray:
-    """y_hat (B, K, F, 2) in the focal frame -> global (B, K, F, 2), float64:
-    y_hat @ [[cos, sin], [-sin, cos]] + origin."""
-    y = np.asarray(y_hat, np.float64)
-    c, s = np.cos(np.asarray(theta, np.float64)), np.sin(np.asarray(theta, np.float64))
-    rot = np.stack([np.stack([c, s], -1), np.stack([-s, c], -1)], -2)      # (B, 2, 2)
-    return np.einsum("bkfi,bij->bkfj", y, rot) + np.asarray(origin, np.float64)[:, None, None]
 
 
 def write_submission(path: str | Path, rows: list[tuple[str, str, np.ndarray, np.ndarray]]) -> Path:

@@ -10,6 +10,8 @@
     pmtorch info    --config NAME [--set k=v ...] [--json [FILE]]
     pmtorch bench   [--config NAME] [--set k=v ...] [--batch B] [--steps S]
                     [--data DIR | --synthetic N] [--json [FILE]]    (pmtorch.bench.run_bench)
+    pmtorch stream  --config NAME [--set k=v ...] [--ckpt CKPT] --scenario DIR --out DIR
+                    [--device ...] [--json [FILE]] (pmcore.replay.add_stream_arguments flags)
 
 Data parallel training: `torchrun --nproc-per-node N -m pmtorch train ...` (hccl on NPU, nccl on
 CUDA, gloo on CPU). Exit status 2 for a usage or data error, with the reason in one line on
@@ -273,6 +275,31 @@ def _info(args) -> int:
     _emit(args, counts)
     return 0
 
+def _stream(args) -> int:
+    from pmcore.replay import check_scenario, run_stream
+    from pmtorch.device import select_device
+    from pmtorch.model import Forecaster, build_model
+
+    check_scenario(args.scenario)  # before the model is built
+    cfg = _config(args)
+    device, msg = select_device(args.device)
+    model = build_model(cfg, seed=cfg.train.seed)
+    if args.ckpt:
+        from pmtorch.checkpoint import restore_checkpoint
+
+        restore_checkpoint(args.ckpt, model, restore_rng=False)
+        weights = f"weights of checkpoint {args.ckpt}"
+    else:
+        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
+                   f"{cfg.train.seed}), untrained")
+    model.to(device)
+    with _lock(Path(args.out), "pmtorch stream", True):
+        summary = run_stream(args, cfg, lambda: Forecaster(model), "pmtorch stream",
+                             f"{weights}; {msg}")
+    _emit(args, summary)
+    return 0
+
+
 def _bench(args) -> int:
     from pmcore.bench import bench_cli
     from pmtorch.bench import run_bench
@@ -281,7 +308,7 @@ def _bench(args) -> int:
 
 
 COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info,
-            "bench": _bench}
+            "bench": _bench, "stream": _stream}
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
@@ -331,6 +358,20 @@ def build_parser() -> argparse.ArgumentParser:
     add_bench_arguments(b)
     b.add_argument("--threads", type=int, default=0,
                    help="torch intra-op threads (0: every core of this process's CPU set)")
+    from pmcore.replay import add_stream_arguments
+
+    st = sub.add_parser("stream", help="replay a raw AV2 scenario through the online path: "
+                        "per-step latency, predictions.jsonl, an animation (pmcore.replay)")
+    st.add_argument("--config", required=True, help="preset name or TOML path")
+    st.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    st.add_argument("--ckpt", default=None, help="pmtorch checkpoint (default: the preset's "
+                    "seeded initial weights, untrained)")
+    st.add_argument("--device", default="auto", choices=["auto", "npu", "cuda", "cpu"])
+    st.add_argument("--threads", type=int, default=0, help="CPU threads for torch (0: torch's "
+                    "default)")
+    st.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                    help="write the summary as JSON to FILE (stdout without FILE)")
+    add_stream_arguments(st)
     return p
 
 def main(argv=None) -> int:

@@ -28,7 +28,7 @@ from .llm import LLMStack
 from .packing import Rows, bucketed_rows, pack_plan, unpack
 from .stream import InteractionModule
 
-__all__ = ["PanguMotion", "build_model", "to_tensors", "rotation"]
+__all__ = ["PanguMotion", "build_model", "to_tensors", "rotation", "Forecaster"]
 
 INPUT_FIELDS = ("x_positions_diff", "x_velocity_diff", "x_angles", "x_valid", "x_key_valid",
                 "x_centers", "x_type", "lane_positions", "lane_centers", "lane_angles",
@@ -274,3 +274,54 @@ def build_model(cfg: Config, llm_tensors: dict | None = None, seed: int = 0,
     if device is not None:
         model.to(device)
     return model
+
+
+class Forecaster:
+    """Online use: `step(frame) -> outputs`, keeping the stream memory between calls.
+
+    frame: one sub-scene's arrays (pmcore.contract.frame of a batch, B may be 1, or an
+    `OnlineFrame.arrays` of pmcore.online), numpy or torch. The first call (and the first after
+    `reset()`) runs without memory. Eval mode, no autograd, on the model's device.
+    `forecast(online_frame) -> Prediction` is the same in global coordinates. The twin of
+    pmjax.model.Forecaster (same methods and attributes).
+    """
+
+    def __init__(self, model: PanguMotion):
+        self.model = model.eval()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the memory: the next frame starts a new stream."""
+        self.memory = None
+        self.frames_seen = 0          # frames since the stream started (the memory's age)
+        self.last_timing: dict[str, float] = {}
+        self._last = None             # (focal_track_id, t) of the last forecast
+
+    def step(self, frame: dict) -> dict:
+        """frame arrays (B, ...) -> outputs y_hat (B, K, F, 2), pi (B, K), y_hat_others
+        (B, N - 1, F, 2) as tensors; the memory moves on to this frame."""
+        with torch.inference_mode():
+            out, self.memory = self.model(frame, self.memory, train=False)
+        self.frames_seen += 1
+        return out
+
+    def forecast(self, frame) -> "Prediction":
+        """A pmcore.online.OnlineFrame -> its Prediction (global coordinates, float64).
+
+        The memory is reset first when pmcore.online.memory_break says it cannot carry (another
+        focal track, time not moving on). `last_timing`: model and to-global milliseconds.
+        """
+        import time
+
+        from pmcore.online import memory_break, to_prediction
+
+        if memory_break(self._last, frame) is not None:
+            self.reset()
+        t0 = time.perf_counter()
+        out = {k: v.cpu().numpy() for k, v in self.step(frame.arrays).items()}
+        t1 = time.perf_counter()
+        pred = to_prediction(frame, out)
+        self.last_timing = {"model": round((t1 - t0) * 1e3, 3),
+                            "global": round((time.perf_counter() - t1) * 1e3, 3)}
+        self._last = (frame.focal_track_id, frame.t)
+        return pred

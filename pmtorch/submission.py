@@ -10,16 +10,15 @@ from pathlib import Path
 
 import numpy as np
 
+from pmcore.geometry import to_global
 from pmcore.metrics import softmax
 
 __all__ = ["local_to_global", "add_predictions", "write_submission"]
 
 
 def local_to_global(traj: np.ndarray, theta: float, origin: np.ndarray) -> np.ndarray:
-    """(..., 2) local positions -> (..., 2) global, float64."""
-    c, s = np.cos(float(theta)), np.sin(float(theta))
-    rt = np.array([[c, s], [-s, c]])
-    return np.asarray(traj, np.float64) @ rt + np.asarray(origin, np.float64)
+    """(..., 2) local positions of one frame -> (..., 2) global, float64 (pmcore.geometry)."""
+    return to_global(traj, np.asarray(origin).reshape(2), np.asarray(theta).reshape(()))
 
 
 def add_predictions(predictions: dict, batch: dict, outputs: dict) -> None:
