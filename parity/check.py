@@ -1,40 +1,88 @@
 """`parity check`: both twins on the same three-frame batch, every tap compared (DESIGN.md Parity).
 
-Numerics policy: float32, dropout / drop-path off (rates set to 0), torch matmul precision
-"highest". Parts, each a table row per compared array:
+Numerics policy: dropout / drop-path off (rates set to 0), torch matmul precision "highest",
+and one of two precisions (`--precision`, default float64):
+
+    float64  both twins' parameters and buffers (`.double()`; every pmjax array cast, the
+             frozen LLM block included) and the batch in float64, JAX under a scoped
+             `jax.enable_x64` (other code in the process keeps float32). Every row twin
+             against twin at FLOAT64_TOLS (1e-9): the twins agree to float64 rounding, so any
+             difference in what they compute shows, and a float32 near-tie cannot flip.
+    float32  every row twin against twin at DEFAULT_TOLS, except the gradients behind a
+             max-pool (MAX_POOLED: the lane encoder max-pools over each lane's points, and a
+             near-tie, value gap below ~1e-6, can pick different points in the two twins):
+             these are judged against a float64 run of the same twins, `grad/<key>` each
+             twin's float32 error against float64 within MAX_POOL_BUDGET (one budget for
+             both), `grad64/<key>` the float64 twins against each other at 1e-9.
+
+Parts, each a table row per compared array:
 
     frame{g}/{tap}       every named intermediate and output, eval mode, frames chained by memory
     frame{g}/memory.*    the memory handed to the next frame
     loss                 clip loss in train mode (BatchNorm batch statistics)
     grad/{torch key}     gradient of each trainable parameter, relative to its norm
+    grad64/{torch key}   float32 only: the max-pool rule's float64 twins
+    bn/{torch key}       BatchNorm running statistics after the train-mode clip
     step/{torch key}     each trainable parameter after one optimizer step
 
-Tolerances (DESIGN.md "Tolerances"): taps 1e-5 max abs; gradients 1e-4 relative to the
-gradient's norm; parameters after one step (both optimizers fed pmtorch's gradients) 1e-6 max abs;
-loss 1e-6 and BatchNorm running statistics 1e-5 relative to their magnitude (table suffix r; n for
-norm-relative). `--tol pattern=value` overrides (fnmatch on the row name). The first failing row in table order is named; exit status 1 on any failure.
+Tolerances (DESIGN.md "Tolerances"; measured errors in docs/parity/README.md):
+
+    kind   float32 (DEFAULT_TOLS)                 float64 (FLOAT64_TOLS)
+    tap    1e-5 max abs                            1e-9 relative to the array's magnitude
+    loss   1e-6 relative                           1e-9 relative
+    grad   1e-4 of the gradient's norm             1e-9 of the gradient's norm
+    bn     1e-5 relative to their magnitude        1e-9 relative
+    step   1e-6 max abs (both optimizers fed       1e-9 max abs
+           pmtorch's gradients)
+    max_pool  1e-2 of the norm, each twin vs float64 (float32 only)
+
+(table suffix r: relative; n: norm-relative). `--tol pattern=value` overrides (fnmatch on the
+row name; `max_pool=value` the budget). The first failing row in table order is named; exit
+status 1 on any failure.
 """
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import dataclasses
 import fnmatch
+import functools
 import json
 import warnings
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Row", "DEFAULT_TOLS", "parity_config", "build_pair", "forward_rows",
+__all__ = ["Row", "DEFAULT_TOLS", "FLOAT64_TOLS", "PRECISIONS", "DEFAULT_PRECISION",
+           "MAX_POOLED", "MAX_POOL_BUDGET", "behind_max_pool", "precision_scope",
+           "float64_pair", "float64_batch", "parity_config", "build_pair", "forward_rows",
            "train_rows", "run_check", "format_table", "first_failure", "main_check", "load_batch"]
 
-DEFAULT_TOLS = {"tap": 1e-5, "loss": 1e-6, "bn": 1e-5, "grad": 1e-4, "step": 1e-6}
+PRECISIONS = ("float64", "float32")
+DEFAULT_PRECISION = "float64"
+# Parameters whose gradient passes through a max over points (the lane encoder's two
+# max-pools over each lane's P points): in float32 a near-tie (value gap below ~1e-6) can
+# pick a different point in each twin, so these gradients are judged against a float64 run
+# instead of twin against twin (docs/parity/README.md, "float32 and the max-pool rule").
+MAX_POOLED = ("lane_embed.",)
+MAX_POOL_BUDGET = 1e-2
+DEFAULT_TOLS = {"tap": 1e-5, "loss": 1e-6, "bn": 1e-5, "grad": 1e-4, "step": 1e-6,
+                "max_pool": MAX_POOL_BUDGET}
+FLOAT64_TOLS = {"tap": 1e-9, "loss": 1e-9, "bn": 1e-9, "grad": 1e-9, "step": 1e-9}
+
+
+def behind_max_pool(key: str) -> bool:
+    """True for a pmtorch parameter key whose gradient passes through a max-pool."""
+    return key.startswith(MAX_POOLED)
 
 
 @dataclasses.dataclass
 class Row:
     """One compared array. `err` is what `tol` bounds: max abs, or for gradients max abs over
-    the gradient's L2 norm (`max_rel` column)."""
+    the gradient's L2 norm (`max_rel` column). `parts`: a max-pool rule row's errors
+    (norm-relative) of each float32 twin against float64 and of the float32 twins against
+    each other: {"pmtorch", "pmjax", "twins"}."""
 
     name: str
     shape: tuple
@@ -44,13 +92,54 @@ class Row:
     ok: bool
     metric: str = "abs"
     note: str = ""
+    parts: dict = dataclasses.field(default_factory=dict)
 
 
-def _tol_for(name: str, kind: str, overrides: dict[str, float]) -> float:
+def _tol_for(name: str, kind: str, overrides: dict[str, float],
+             defaults: dict[str, float] = DEFAULT_TOLS) -> float:
     for pat, v in overrides.items():
         if fnmatch.fnmatchcase(name, pat) or name.endswith("/" + pat) or name == pat:
             return v
-    return DEFAULT_TOLS[kind]
+    if kind == "max_pool" and "max_pool" in overrides:   # `--tol max_pool=value`: the budget
+        return overrides["max_pool"]
+    return defaults[kind]
+
+
+def precision_scope(precision: str):
+    """The JAX context a check of `precision` runs in: float64 turns on jax_enable_x64 for its
+    duration only (`jax.enable_x64`, scoped: other code in the process keeps float32), float32
+    turns it off (a process that enabled x64 still checks float32)."""
+    import jax
+
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    return jax.enable_x64(precision == "float64")
+
+
+def float64_batch(batch: dict) -> dict:
+    """The batch with every floating array as float64 (float32 values are exact in float64)."""
+    return {k: (v.astype(np.float64) if isinstance(v, np.ndarray) and v.dtype.kind == "f" else v)
+            for k, v in batch.items()}
+
+
+def float64_pair(t, j, copy_models: bool = False):
+    """(pmtorch, pmjax) twins with every floating parameter and buffer in float64 (`.double()`;
+    each pmjax array cast, the LLM block's Frozen arrays included). Call within
+    precision_scope("float64"). copy_models: cast copies and leave t and j as they are."""
+    import jax
+    import jax.numpy as jnp
+    from flax import nnx
+
+    if not jax.config.jax_enable_x64:
+        raise RuntimeError("float64_pair needs jax_enable_x64 (precision_scope('float64'))")
+    t64 = (copy.deepcopy(t) if copy_models else t).double()
+    graphdef, state = nnx.split(j)
+    state = jax.tree.map(
+        lambda a: a.astype(jnp.float64) if jnp.issubdtype(a.dtype, jnp.floating) else a, state)
+    if copy_models:
+        return t64, nnx.merge(graphdef, state)
+    nnx.update(j, state)
+    return t64, j
 
 
 def compare(name: str, ref, got, tol: float, metric: str = "abs") -> Row:
@@ -176,8 +265,10 @@ def _jax_forward():
     return _JIT_FORWARD
 
 
-def forward_rows(t, j, batch: dict, tols: dict[str, float]) -> list[Row]:
-    """Eval-mode forward of every frame with chained memory; taps, outputs and memory."""
+def forward_rows(t, j, batch: dict, tols: dict[str, float],
+                 defaults: dict[str, float] = DEFAULT_TOLS, metric: str = "abs") -> list[Row]:
+    """Eval-mode forward of every frame with chained memory; taps, outputs and memory.
+    metric: "abs" (float32: max abs) or "rel" (float64: relative to the array's magnitude)."""
     import jax.numpy as jnp
     import torch
 
@@ -198,39 +289,74 @@ def forward_rows(t, j, batch: dict, tols: dict[str, float]) -> list[Row]:
                 rows.append(Row(n, (), float("inf"), float("inf"), 0.0, False,
                                 note=f"tap only in {'pmjax' if k in jt else 'pmtorch'}"))
                 continue
-            rows.append(compare(n, _np(tt[k]), _np(jt[k]), _tol_for(n, "tap", tols)))
+            rows.append(compare(n, _np(tt[k]), _np(jt[k]), _tol_for(n, "tap", tols, defaults),
+                                metric))
         for k in tout:
             n = f"frame{g}/out.{k}"
-            rows.append(compare(n, _np(tout[k]), _np(jout[k]), _tol_for(n, "tap", tols)))
+            rows.append(compare(n, _np(tout[k]), _np(jout[k]), _tol_for(n, "tap", tols, defaults),
+                                metric))
         for k in sorted(tmem):
             n = f"frame{g}/memory.{k}"
-            rows.append(compare(n, _np(tmem[k]), _np(jmem[k]), _tol_for(n, "tap", tols)))
+            rows.append(compare(n, _np(tmem[k]), _np(jmem[k]), _tol_for(n, "tap", tols, defaults),
+                                metric))
     return rows
 
 
-def train_rows(t, j, batch: dict, cfg, tols: dict[str, float]) -> list[Row]:
-    """Loss and gradients in train mode, then one optimizer step; see parity.train_parts."""
+def train_rows(t, j, batch: dict, cfg, tols: dict[str, float],
+               defaults: dict[str, float] = DEFAULT_TOLS, reference=None) -> list[Row]:
+    """Loss and gradients in train mode, then one optimizer step; see parity.train_parts.
+    reference: float64 gradients of both twins (train_parts.float64_gradients), for the
+    max-pool rule of a float32 check."""
     from parity.train_parts import loss_grads_step
 
-    return loss_grads_step(t, j, batch, cfg, tols, compare, _tol_for, Row)
+    tol_for = functools.partial(_tol_for, defaults=defaults)
+    return loss_grads_step(t, j, batch, cfg, tols, compare, tol_for, Row, reference=reference)
 
 
 def run_check(cfg, batch: dict | None = None, *, seed: int = 0, direction: str = "torch2jax",
               weights=None, tols: dict[str, float] | None = None, perturb=None,
-              train: bool = True) -> list[Row]:
-    """All rows for `cfg` (made parity-safe). `perturb(t, j)` may alter a twin after conversion."""
+              train: bool = True, precision: str = DEFAULT_PRECISION) -> list[Row]:
+    """All rows for `cfg` (made parity-safe). `perturb(t, j)` may alter a twin after conversion
+    (before any cast to float64, so every run of the check sees it).
+
+    precision "float64": both twins and the batch in float64, every row twin against twin at
+    FLOAT64_TOLS. "float32": every row twin against twin at DEFAULT_TOLS except the gradients
+    of the parameters behind a max-pool (MAX_POOLED), which are judged against a float64 run
+    of the same twins: `grad/<key>` bounds each twin's float32 error against float64 by
+    MAX_POOL_BUDGET (one budget for both twins), `grad64/<key>` the twins' float64 gradients
+    against each other at FLOAT64_TOLS."""
     import torch
 
+    from parity import train_parts
+
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
     torch.set_float32_matmul_precision("highest")
     cfg = parity_config(cfg)
     tols = dict(tols or {})
     batch = load_batch(cfg, seed=seed) if batch is None else batch
-    t, j = build_pair(cfg, seed, direction, weights)
-    if perturb is not None:
-        perturb(t, j)
-    rows = forward_rows(t, j, batch, tols)
+    with precision_scope("float32"):
+        t, j = build_pair(cfg, seed, direction, weights)
+        if perturb is not None:
+            perturb(t, j)
+    if precision == "float64":
+        with precision_scope("float64"):
+            t, j = float64_pair(t, j)
+            b64 = float64_batch(batch)
+            rows = forward_rows(t, j, b64, tols, FLOAT64_TOLS, metric="rel")
+            if train:
+                rows += train_rows(t, j, b64, cfg, tols, FLOAT64_TOLS)
+        return rows
+    reference = None
     if train:
-        rows += train_rows(t, j, batch, cfg, tols)
+        with precision_scope("float64"):
+            t64, j64 = float64_pair(t, j, copy_models=True)
+            reference = train_parts.float64_gradients(t64, j64, float64_batch(batch), cfg)
+            del t64, j64
+    with precision_scope("float32"):
+        rows = forward_rows(t, j, batch, tols)
+        if train:
+            rows += train_rows(t, j, batch, cfg, tols, reference=reference)
     return rows
 
 
@@ -283,9 +409,11 @@ def _write_json(path: Path, obj) -> None:
     path.write_text(json.dumps(obj, indent=1))
 
 
-def _report(cfg_name: str, direction: str, rows: list[Row], width: str = "full") -> dict:
+def _report(cfg_name: str, direction: str, rows: list[Row], width: str = "full",
+            precision: str = DEFAULT_PRECISION) -> dict:
     bad = first_failure(rows)
-    return {"config": cfg_name, "direction": direction, "width": width, "ok": bad is None,
+    return {"config": cfg_name, "direction": direction, "width": width,
+            "precision": precision, "ok": bad is None,
             "first_failure": None if bad is None else bad.name,
             "rows": [dataclasses.asdict(r) for r in rows]}
 
@@ -303,19 +431,20 @@ def main_check(args) -> int:
         raise ValueError("--weights is a pmtorch checkpoint of one preset: give one --config "
                          "and --direction torch2jax")
     kw = dict(weights=args.weights, tols=_parse_tols(args.tol), seed=args.seed,
+              precision=getattr(args, "precision", DEFAULT_PRECISION),
               train=not getattr(args, "forward_only", False), overrides=args.set,
               batch_fn=lambda c: load_batch(c, args.data, args.synthetic, args.seed))
     if len(names) == 1 and len(directions) == 1:
         s, rows = sweep.check_one(names[0], directions[0], width, **kw)
         print(format_table(rows))
         if args.json is not None:
-            _write_json(args.json, _report(names[0], directions[0], rows, width))
+            _write_json(args.json, _report(names[0], directions[0], rows, width, kw["precision"]))
         bad = first_failure(rows)
         if bad is not None:
             print(f"FAILED: {s.failed} of {len(rows)} rows; first failing tap: {bad.name} "
                   f"(max abs {bad.max_abs:.3g}, tol {bad.tol:g})")
             return 1
-        print(f"ok: {len(rows)} rows within tolerance ({directions[0]})")
+        print(f"ok: {len(rows)} rows within tolerance ({directions[0]}, {kw['precision']})")
         return 0
     reports, n_bad = [], 0
     w = max(len(n) for n in names)
@@ -324,10 +453,10 @@ def main_check(args) -> int:
             s, rows = sweep.check_one(name, d, width, **kw)
             n_bad += not s.ok
             print(sweep.summary_line(s, w), flush=True)
-            reports.append(_report(name, d, rows, width))
+            reports.append(_report(name, d, rows, width, kw["precision"]))
     n = len(names) * len(directions)
     if args.json is not None:
         _write_json(args.json, {"ok": n_bad == 0, "checks": reports})
     print(f"{'FAILED' if n_bad else 'ok'}: {n - n_bad} of {n} checks within tolerance "
-          f"({width} width)")
+          f"({width} width, {kw['precision']})")
     return 1 if n_bad else 0

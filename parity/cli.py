@@ -7,7 +7,7 @@
     parity convert upstream CKPT DST --config NAME [--framework torch|jax]
     parity check --config NAME [NAME ...] | --all  [--weights FILE] [--data DIR | --synthetic N]
                  [--json FILE] [--direction torch2jax|jax2torch|both] [--width full|ci]
-                 [--tol tap=value] [--forward-only]
+                 [--precision float64|float32] [--tol tap=value] [--forward-only]
     parity bench --config NAME --batch B --steps N [--data DIR | --synthetic N] [--json FILE]
                  [--twins jax,torch] [--llm config|both]    (parity.bench)
 """
@@ -64,8 +64,11 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser(
         "check", help="run both twins on one batch and compare every tap",
         description="Both twins on one three-frame batch: every tap, the outputs, the loss, "
-        "the gradients and one optimizer step compared (DESIGN.md Tolerances). One preset and "
-        "one direction print the table; several print one summary line per check. "
+        "the gradients, the BatchNorm statistics and one optimizer step compared, in float64 "
+        "by default (every row twin against twin at 1e-9; --precision float32: DESIGN.md "
+        "Tolerances, with the lane encoder's gradients judged against float64, see "
+        "docs/parity/README.md). One preset and one direction print the table; several print "
+        "one summary line per check. "
         "Exit status: 0 all within tolerance, 1 any row failed, 2 bad arguments.")
     cg = c.add_mutually_exclusive_group(required=True)
     cg.add_argument("--config", nargs="+", metavar="NAME",
@@ -84,7 +87,18 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--width", choices=("full", "ci"), default="full",
                    help="full: each preset as written; ci: tiny's widths, the preset's tree "
                    "kept (parity.sweep)")
-    c.add_argument("--tol", action="append", default=[], metavar="tap=value")
+    from parity.check import DEFAULT_PRECISION, PRECISIONS   # numpy-only import
+
+    c.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
+                   help="float64 (default): both twins and the batch in float64, every row "
+                   "twin against twin at ~1e-9 (parity.check.FLOAT64_TOLS); float32: the "
+                   "float32 tolerances, the gradients behind the lane encoder's max-pools "
+                   "judged against a float64 run (each twin's error within "
+                   "parity.check.MAX_POOL_BUDGET of the gradient's norm) and the float64 "
+                   "twins against each other")
+    c.add_argument("--tol", action="append", default=[], metavar="tap=value",
+                   help="override a tolerance: fnmatch pattern on the row name = value "
+                   "(max_pool=value: the float32 max-pool budget)")
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--forward-only", action="store_true",
                    help="compare the forward taps only (skip loss, gradients and the step)")

@@ -22,7 +22,7 @@ __all__ = ["CI_MODEL", "CI_LLM", "ci_width", "resolve_names", "Summary", "check_
 WIDTHS = ("full", "ci")
 CI_MODEL = {"embed_dim": 32, "num_heads": 4, "agent_dims": (8, 16, 32), "agent_heads": (1, 2, 4)}
 CI_LLM = {"hidden_size": 64, "intermediate_size": 128, "num_heads": 4, "head_dim": 16}
-KINDS = ("tap", "loss", "grad", "bn", "step")
+KINDS = ("tap", "loss", "grad", "bn", "step", "max_pool", "grad64")
 
 
 def ci_width(cfg: Config) -> Config:
@@ -62,6 +62,7 @@ class Summary:
     config: str
     direction: str
     width: str
+    precision: str
     ok: bool
     rows: int
     failed: int
@@ -72,12 +73,16 @@ class Summary:
 
 def worst_by_kind(rows) -> dict[str, float]:
     """The largest bounded error (Row.max_abs for taps and steps, Row.max_rel for the relative
-    and norm-relative kinds) per kind: tap (frame*/...), loss, grad, bn, step."""
+    and norm-relative kinds) per kind: tap (frame*/...), loss, grad, bn, step; a float32 check
+    adds max_pool (the max-pool rule's float32 gradients against float64) and grad64 (those
+    gradients' float64 twins against each other)."""
     out: dict[str, float] = {}
     for r in rows:
         if r.note.startswith("skipped"):
             continue
         kind = "tap" if r.name.startswith("frame") else r.name.split("/")[0]
+        if r.note.startswith("max-pool rule"):
+            kind = "max_pool"               # a float32 gradient against float64, not a twin
         err = r.max_abs if r.metric == "abs" else r.max_rel
         out[kind] = max(out.get(kind, 0.0), err)
     return {k: out[k] for k in KINDS if k in out} | {k: v for k, v in out.items() if k not in KINDS}
@@ -97,7 +102,8 @@ def check_one(name: str, direction: str, width: str = "full", *, overrides=(), b
     batch = (batch_fn or (lambda c: check.load_batch(c, seed=kw.get("seed", 0))))(cfg)
     rows = check.run_check(cfg, batch, direction=direction, **kw)
     bad = check.first_failure(rows)
-    s = Summary(name, direction, width, bad is None, len(rows), sum(not r.ok for r in rows),
+    s = Summary(name, direction, width, kw.get("precision", check.DEFAULT_PRECISION), bad is None,
+                len(rows), sum(not r.ok for r in rows),
                 None if bad is None else bad.name, worst_by_kind(rows),
                 time.perf_counter() - start)
     return s, rows
@@ -106,5 +112,6 @@ def check_one(name: str, direction: str, width: str = "full", *, overrides=(), b
 def summary_line(s: Summary, name_width: int = 26) -> str:
     worst = "  ".join(f"{k} {v:.1e}" for k, v in s.worst.items())
     verdict = "ok  " if s.ok else f"FAIL {s.failed} rows, first {s.first_failure};"
-    return (f"{s.config:<{name_width}} {s.direction:<9} {s.width:<4} {verdict} {s.rows} rows  "
+    return (f"{s.config:<{name_width}} {s.direction:<9} {s.width:<4} {s.precision:<7} {verdict} "
+            f"{s.rows} rows  "
             f"{worst}  {s.seconds:.1f} s")
