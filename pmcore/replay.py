@@ -3,7 +3,9 @@
 The scenario's parquet is read as the rows a vehicle stack would have received
 (`read_observations`), stepped at 10 Hz; from the first step with a full history on, every
 `every` steps (1 s) the rows of the last T steps go through `pmcore.online.OnlineScene` and a
-twin's `Forecaster.forecast`, whose memory carries from one prediction to the next. A second
+twin's `Forecaster.forecast`, whose memory carries from one prediction to the next. Every frame
+is padded to the largest agent and lane counts of the stream, so a jitted twin compiles one
+shape (twice: the first frame runs without memory). A second
 Forecaster, reset before every prediction, gives the memory-less forecast beside it.
 
 Writes under --out: `predictions.jsonl` (one line per prediction: time, latency, focal modes,
@@ -119,12 +121,24 @@ def run_stream(args, cfg, make_forecaster, prog: str, weights: str, echo=print) 
     echo(f"{prog}: scenario {meta['scenario_id']} ({meta['city']}), {meta['steps']} steps at "
          f"{1 / d.step_seconds:.0f} Hz, focal track {meta['focal_track_id']}, "
          f"{len(scene.lanes)} lanes; a prediction every {args.every * d.step_seconds:g} s")
+    focal = meta["focal_track_id"]
+    steps = range(T - 1, meta["steps"], args.every)
+    buffers = {i: np.flatnonzero((step <= i) & (step > i - T)) for i in steps}  # the vehicle's
+    # one padded shape for the whole stream (a jitted twin compiles it once): the largest
+    # N and M of its frames, as a vehicle would fix them with min_agents / min_lanes
+    for i in steps:
+        try:
+            a = scene.frame(obs.select(buffers[i]), i * d.step_seconds, focal).arrays
+        except OnlineInputError:
+            continue
+        scene.min_agents = max(scene.min_agents, a["x_valid"].shape[1])
+        scene.min_lanes = max(scene.min_lanes, a["lane_valid"].shape[1])
     stream = make_forecaster()
     baseline = None if args.no_baseline else make_forecaster()
-    records, focal = [], meta["focal_track_id"]
-    for i in range(T - 1, meta["steps"], args.every):
+    records = []
+    for i in steps:
         t = i * d.step_seconds
-        rows = np.flatnonzero((step <= i) & (step > i - T))               # the vehicle's buffer
+        rows = buffers[i]
         t0 = time.perf_counter()
         try:
             frame = scene.frame(obs.select(rows), t, focal)
@@ -141,7 +155,8 @@ def run_stream(args, cfg, make_forecaster, prog: str, weights: str, echo=print) 
         truth = focal_truth(obs, step, focal, i, F)
         if baseline is not None:
             baseline.reset()
-            rec["memoryless"] = baseline.forecast(frame).to_json()
+            alone = baseline.forecast(frame).to_json()
+            rec["memoryless"] = {"probs": alone["probs"], "modes": alone["modes"]}
         if np.isfinite(truth).all():
             rec["errors"] = focal_errors(pred.modes, truth)
             if baseline is not None:

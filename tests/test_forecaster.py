@@ -109,6 +109,22 @@ def test_online_stream_equals_the_training_clip(cfg, twins_pair, online_frames):
     assert _max_err(first, _np(want)) > 1e-3
 
 
+@pytest.mark.heavy
+def test_twins_agree_with_the_trajectory_stream(online_frames):
+    """realmotion: the AT stream's memory (x_mode, glo_y_hat) carried too (extra compiles)."""
+    from parity.twins import torch_to_jax_model
+    from pmjax.model import Forecaster as JaxForecaster
+    from pmtorch.model import Forecaster as TorchForecaster
+    from pmtorch.model import build_model
+
+    torch.set_float32_matmul_precision("highest")
+    t = build_model(load_config("realmotion"), seed=0)
+    t_fc, j_fc = TorchForecaster(t), JaxForecaster(torch_to_jax_model(t)[0])
+    for g, fr in enumerate(online_frames):
+        ot, oj = _np(t_fc.step(fr.arrays)), _np(j_fc.step(fr.arrays))
+        assert _max_err(ot, oj) <= TOL, f"frame {g}: outputs differ by {_max_err(ot, oj):.3g}"
+
+
 def test_reset_and_memory_break(twins_pair, online_frames):
     from pmtorch.model import Forecaster
 
