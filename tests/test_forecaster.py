@@ -142,3 +142,19 @@ def test_reset_and_memory_break(twins_pair, online_frames):
     alone = Forecaster(twins_pair[0]).forecast(online_frames[1])
     assert fc.frames_seen == 1
     np.testing.assert_allclose(back.modes, alone.modes, atol=1e-6)
+
+
+def test_degenerate_scenes_reach_the_model_cleanly(cfg, twins_pair):
+    """A frame of the focal agent alone on a map without lanes (every slot but one padding)
+    runs through the Forecaster to finite global predictions, with no other agents."""
+    from pmcore.online import Observations
+    from pmtorch.model import Forecaster
+
+    t = np.arange(30) * 0.1
+    obs = Observations(["f"] * 30, ["vehicle"] * 30, t, np.stack([100 + 5 * t, 0 * t], 1),
+                       np.zeros(30), np.tile([5.0, 0.0], (30, 1)))
+    scene = OnlineScene(cfg.data, np.zeros((0, cfg.data.lane_points, 2), np.float32))
+    fr = scene.frame(obs, 2.9, "f")
+    pred = Forecaster(twins_pair[0]).forecast(fr)
+    assert np.isfinite(pred.modes).all() and np.isfinite(pred.probs).all()
+    assert pred.others == {} and np.isclose(pred.probs.sum(), 1)
