@@ -86,3 +86,41 @@ def test_pmjax_stream(tmp_path, capsys):
     assert "seeded initial weights" in text and text.count(" ms, model ") == 3
     recs = _check_outputs(out, TEST, [29, 39, 49], anim_frames=5)
     assert not any("errors" in r for r in recs)     # a test-split scenario: no future
+
+
+def test_pmtorch_stream_from_a_checkpoint(tmp_path, capsys):
+    """--ckpt: the stream's predictions are those of the checkpoint's weights (changed from the
+    seeded ones), run here through the online builder and a Forecaster directly."""
+    import warnings
+
+    from pmcore.config import load_config
+    from pmcore.online import OnlineScene
+    from pmtorch.checkpoint import save_checkpoint
+    from pmtorch.cli import main
+    from pmtorch.model import Forecaster, build_model
+
+    cfg = load_config("tiny")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = build_model(cfg, seed=cfg.train.seed)
+    import torch
+
+    with torch.no_grad():   # other trainable weights than the seeded ones, the same LLM block
+        for p in model.decoder.parameters():
+            p.add_(torch.randn_like(p) * 0.1)
+    save_checkpoint(tmp_path / "ck", model, meta={"step": 0})
+    out = tmp_path / "s"
+    assert main(["stream", "--config", "tiny", "--ckpt", str(tmp_path / "ck"), "--scenario",
+                 str(SAMPLES / TEST), "--out", str(out), "--format", "none", "--no-baseline",
+                 "--threads", "1"]) == 0
+    assert "weights of checkpoint" in capsys.readouterr().out
+    recs = _records(out)
+    obs, step, meta = read_observations(SAMPLES / TEST)
+    scene = OnlineScene(cfg.data, meta["map"], min_agents=16, min_lanes=144)
+    fc = Forecaster(model)
+    for r in recs:
+        fr = scene.frame(obs.select(np.flatnonzero(step <= r["step"])), r["t"],
+                         meta["focal_track_id"])
+        want = fc.forecast(fr)
+        np.testing.assert_allclose(np.asarray(r["modes"]), want.modes, atol=2e-3)  # 3 decimals
+        np.testing.assert_allclose(np.asarray(r["probs"]), want.probs, atol=2e-3)
