@@ -124,3 +124,43 @@ def test_pmtorch_stream_from_a_checkpoint(tmp_path, capsys):
         want = fc.forecast(fr)
         np.testing.assert_allclose(np.asarray(r["modes"]), want.modes, atol=2e-3)  # 3 decimals
         np.testing.assert_allclose(np.asarray(r["probs"]), want.probs, atol=2e-3)
+
+
+@pytest.mark.heavy
+def test_pmjax_stream_from_a_checkpoint(tmp_path, capsys):
+    """pmjax stream --ckpt DIR restores an orbax checkpoint folder and streams its weights."""
+    import warnings
+
+    import jax
+    from flax import nnx
+
+    from pmcore.config import load_config
+    from pmcore.online import OnlineScene
+    from pmjax.checkpoint import Checkpointer
+    from pmjax.cli import main
+    from pmjax.model import Forecaster, build_model
+    from pmjax.train import Trainer
+
+    cfg = load_config("tiny")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        model = build_model(cfg, seed=cfg.train.seed)
+    key = jax.random.key(1)   # other trainable weights than the seeded ones (not the LLM's)
+    params = nnx.state(model.decoder, nnx.Param)
+    nnx.update(model.decoder, jax.tree.map(
+        lambda x: x + 0.1 * jax.random.normal(key, x.shape, x.dtype), params))
+    ck = Checkpointer(tmp_path / "ck")
+    ck.save(Trainer(model, cfg, 1), 0, 0)
+    ck.close()
+    out = tmp_path / "s"
+    assert main(["stream", "--config", "tiny", "--ckpt", str(tmp_path / "ck"), "--scenario",
+                 str(SAMPLES / TEST), "--out", str(out), "--format", "none",
+                 "--no-baseline"]) == 0
+    assert "weights of checkpoint" in capsys.readouterr().out
+    obs, step, meta = read_observations(SAMPLES / TEST)
+    scene = OnlineScene(cfg.data, meta["map"], min_agents=16, min_lanes=144)
+    fc = Forecaster(model)
+    for r in _records(out):
+        fr = scene.frame(obs.select(np.flatnonzero(step <= r["step"])), r["t"],
+                         meta["focal_track_id"])
+        np.testing.assert_allclose(np.asarray(r["modes"]), fc.forecast(fr).modes, atol=2e-3)
