@@ -19,7 +19,9 @@ Documented behaviour on imperfect input (counted in `OnlineFrame.report`, never 
 - an object type outside AV2's ObjectType values is treated as "unknown" (combined type 3);
 - tracks that appear or vanish inside the window have the slots they were observed in; a track
   not observed at t is not an agent of the frame (as in the dataset);
-- a map without lanes gives M = 0 (every agent but the focal one is then an outlier).
+- a map without lanes gives M = 0 (every agent but the focal one is then an outlier);
+- agents follow the focal track in the order of their first row (the parquet's track order in
+  a replay, as ingest orders them); another row order permutes them, not the forecast.
 Errors (`OnlineInputError`, one line): no rows, arrays of different lengths, a focal track
 without a usable observation at t, a row later than t, a non-finite t.
 """

@@ -158,3 +158,24 @@ def test_degenerate_scenes_reach_the_model_cleanly(cfg, twins_pair):
     pred = Forecaster(twins_pair[0]).forecast(fr)
     assert np.isfinite(pred.modes).all() and np.isfinite(pred.probs).all()
     assert pred.others == {} and np.isclose(pred.probs.sum(), 1)
+
+
+def test_row_order_does_not_change_the_forecast(cfg, twins_pair, online_frames):
+    """Rows in time order (as a vehicle stack receives them) instead of the parquet's track
+    order: other agent order in the frame, the same forecast for every track."""
+    from pmtorch.model import Forecaster
+
+    obs, step, meta = read_observations(SAMPLES / SID, cfg.data.step_seconds)
+    scene = OnlineScene(cfg.data, meta["map"], min_agents=32, min_lanes=64)
+    rows = np.flatnonzero(step <= 49)
+    by_time = rows[np.argsort(step[rows], kind="stable")]
+    fr = scene.frame(obs.select(by_time), 4.9, meta["focal_track_id"])
+    assert list(fr.track_ids) != list(online_frames[2].track_ids)
+    assert sorted(fr.track_ids) == sorted(online_frames[2].track_ids)
+    a = Forecaster(twins_pair[0]).forecast(fr)
+    b = Forecaster(twins_pair[0]).forecast(online_frames[2])
+    np.testing.assert_allclose(a.modes, b.modes, atol=1e-3)
+    np.testing.assert_allclose(a.probs, b.probs, atol=1e-5)
+    assert a.others.keys() == b.others.keys()
+    for k in a.others:
+        np.testing.assert_allclose(a.others[k], b.others[k], atol=1e-3)
