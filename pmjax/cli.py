@@ -1,19 +1,23 @@
 """`pmjax`: train, evaluate, predict, inspect and benchmark the JAX twin.
 
     pmjax train   --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
-                  [--resume | --overwrite]
-    pmjax eval    --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
-    pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR [--ckpt DIR]
+                  [--resume | --overwrite] [--no-progress]
+    pmjax eval    --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
+                  [--ckpt DIR] [--split val]
+    pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
+                  [--ckpt DIR] [--split test]
     pmjax info    --config FILE [--set k=v]... [--json FILE]
-    pmjax bench   (pmcore.bench.add_bench_arguments flags; pmjax.bench.run_bench)
+    pmjax bench   (pmcore.bench_args.add_bench_arguments flags; pmjax.bench.run_bench)
     pmjax stream  --config FILE [--set k=v]... [--ckpt DIR] --scenario DIR --out DIR
                   (pmcore.replay.add_stream_arguments flags)
 
---data: a preprocessed folder (pmcore preprocess; index.json with splits). --synthetic N:
-N synthetic AV2 scenes (plus N//4 val and test scenes) are written to <out>/data/raw and
-preprocessed into <out>/data/processed. Training writes <out>/metrics.jsonl,
-<out>/learning_curve.png, checkpoints under <out>/checkpoints and scene plots under
-<out>/plots; --ckpt defaults to <out>/checkpoints (best checkpoint, else latest).
+The same flags, folders and files as `pmtorch` (pmcore.rundata): --data is a preprocessed
+folder (index.json) or a raw AV2 folder <raw>/<split>/<id>/... (preprocessed once into
+<out>/data/processed, the split taken from the folder); --synthetic N writes N train and N//4
+val and test scenes under <out>/data. Training needs a val split and writes <out>/log.jsonl,
+<out>/metrics.json (printed as a table), <out>/config.json, <out>/learning_curve.png, scene
+plots under <out>/plots and checkpoints under <out>/checkpoints; --ckpt defaults to
+<out>/checkpoints (best checkpoint, else latest).
 
 An output folder belongs to one run (pmcore.rundir): a command holds <out>/.lock while it
 writes, and `train` into a folder that holds a run needs --resume (continue from the newest
@@ -29,16 +33,16 @@ import sys
 from pathlib import Path
 
 from pmcore.envhelp import environment_help
-from pmcore.errors import DataError, RunDirError, add_debug_flag, cli_main, positive_int
+from pmcore.errors import RunDirError, add_debug_flag, cli_main, positive_int
 
 __all__ = ["main"]
 
-# what makes a folder a run's, and what --overwrite removes (the synthetic data cache stays)
-RUN_MARKERS = ("checkpoints", "metrics.jsonl")
-RUN_OUTPUTS = ("checkpoints", "metrics.jsonl", "config.json", "learning_curve.png", "plots")
 
 
-def _parser() -> argparse.ArgumentParser:
+def _parser(argv=None) -> argparse.ArgumentParser:
+    """The parser; with `argv`, the `stream` flags are added only when argv names `stream`
+    (pmcore.replay imports av2 and through it torch: `--help` and the other commands stay
+    fast)."""
     p = argparse.ArgumentParser(prog="pmjax", description=__doc__.split("\n\n")[0],
                                 epilog=environment_help("PM_MALLOC_TUNE", "PMJAX_COMPILE_CACHE",
                                                        "JAX_COORDINATOR_ADDRESS", "XLA_FLAGS",
@@ -59,11 +63,12 @@ def _parser() -> argparse.ArgumentParser:
             s.add_argument("--json", help="write the counts as JSON to this file")
             continue
         src = s.add_mutually_exclusive_group(required=True)
-        src.add_argument("--data", help="preprocessed data folder (index.json)")
-        src.add_argument("--synthetic", type=positive_int,
-                         help="generate N synthetic training scenes")
+        src.add_argument("--data", help="preprocessed (index.json) or raw AV2 folder "
+                         "(<raw>/<split>/<id>/...)")
+        src.add_argument("--synthetic", type=positive_int, metavar="N",
+                         help="N synthetic train scenes (and N//4 val and test scenes)")
         s.add_argument("--out", required=True, help="output folder")
-        s.add_argument("--no-progress", action="store_true")
+        s.add_argument("--no-progress", action="store_true", help="no progress bars")
         if name == "train":
             again = s.add_mutually_exclusive_group()
             again.add_argument("--resume", action="store_true", help="continue the run in "
@@ -71,12 +76,12 @@ def _parser() -> argparse.ArgumentParser:
             again.add_argument("--overwrite", action="store_true", help="replace the run in "
                                "--out (its checkpoints, log and plots are deleted first)")
         else:
-            s.add_argument("--ckpt", help="checkpoint folder (default <out>/checkpoints)")
+            s.add_argument("--ckpt", "--checkpoint", dest="ckpt",
+                           help="checkpoint folder (default <out>/checkpoints)")
             s.add_argument("--split", default="val" if name == "eval" else "test")
-    from pmcore.bench import add_bench_arguments
+    from pmcore.bench_args import add_bench_arguments
     add_bench_arguments(sub.add_parser(
         "bench", help="throughput, latency, compile time, LLM block rate (pmjax.bench)"))
-    from pmcore.replay import add_stream_arguments
     st = sub.add_parser("stream", help="replay a raw AV2 scenario through the online path: "
                         "per-step latency, predictions.jsonl, an animation (pmcore.replay)")
     st.add_argument("--config", required=True, help="preset name or TOML file")
@@ -84,7 +89,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="override section.key=value (repeatable)")
     st.add_argument("--ckpt", help="checkpoint folder (default: the preset's seeded initial "
                     "weights, untrained)")
-    add_stream_arguments(st)
+    if argv is None or "stream" in argv:
+        from pmcore.replay import add_stream_arguments
+        add_stream_arguments(st)
     for s in sub.choices.values():
         if s.prog.split()[-1] != "info":
             s.add_argument("--compile-cache", metavar="DIR", default=None,
@@ -94,47 +101,13 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
-def _synthetic(out: Path, n: int, cfg) -> Path:
-    from pmcore.preprocess import preprocess
-    from pmcore.synthetic import write_synthetic
+def _data_root(args, cfg, prog: str, need) -> Path:
+    """The index.json folder of --data / --synthetic (pmcore.rundata; each host writes its
+    own copy, as it reads its own shard)."""
+    from pmcore.rundata import prepare_data
 
-    raw, proc = out / "data" / "raw", out / "data" / "processed"
-    if not (proc / "index.json").exists():
-        write_synthetic(raw, n, seed=cfg.train.seed, split="train")
-        write_synthetic(raw, max(1, n // 4), seed=cfg.train.seed + 1, split="val")
-        write_synthetic(raw, max(1, n // 4), seed=cfg.train.seed + 2, split="test")
-        summary = preprocess(raw, proc, workers=1, cfg=cfg.data, progress=True)
-        if summary.failed:
-            print(f"pmjax: {len(summary.failed)} synthetic scenes failed: {summary.failed}",
-                  file=sys.stderr)
-    return proc
-
-
-def _data_root(data: str) -> Path:
-    """A --data folder with an index.json, or a DataError that says what the folder holds."""
-    from pmcore.preprocess import find_scenarios
-
-    root = Path(data)
-    if not root.is_dir():
-        raise DataError(f"--data {root}: no such directory (give a `pmcore preprocess` output "
-                        "folder, or --synthetic N)")
-    if not (root / "index.json").is_file():
-        n = len(find_scenarios(root))
-        if n:
-            raise DataError(f"--data {root}: {n} raw AV2 scenarios and no index.json: "
-                            f"preprocess them first (`pmcore preprocess --raw {root} --out "
-                            "DIR`) and pass --data DIR")
-        raise DataError(f"--data {root}: no index.json and no scenario_*.parquet under it "
-                        "(give a `pmcore preprocess` output folder)")
-    return root
-
-
-def _datasets(args, cfg):
-    from pmcore.dataset import SceneDataset
-
-    root = (_synthetic(Path(args.out), args.synthetic, cfg) if args.synthetic
-            else _data_root(args.data))
-    return lambda split: SceneDataset(root, cfg.data, split=split)
+    return prepare_data(Path(args.out).resolve(), args.data, args.synthetic, cfg,
+                        progress=not args.no_progress, prog=prog, need=need)
 
 
 def _lock(args, prog: str):
@@ -200,7 +173,7 @@ def _restore(trainer, args):
 
     ck = Checkpointer(_ckpt_dir(args))
     meta = ck.restore_newest(trainer, prefer_best=True)
-    print(f"pmjax: restored step {meta['step']} from {meta['restored_from']}")
+    print(f"pmjax {args.cmd}: restored step {meta['step']} from {meta['restored_from']}")
     ck.close()
 
 
@@ -211,19 +184,22 @@ def _cmd_train(args, cfg) -> int:
 
     import jax
     from pmcore.config import config_to_dict
+    from pmcore.rundata import (CONFIG_NAME, CURVE_NAME, LOG_NAME, METRICS_NAME, RUN_MARKERS,
+                                RUN_OUTPUTS, metrics_table, split_dataset)
     from pmcore.rundir import claim_run_dir, truncate_log, write_atomic
 
     out = Path(args.out).resolve()
     main_process = jax.process_index() == 0
+    say = print if main_process else (lambda *a, **k: None)
     if main_process:
         claim_run_dir(out, RUN_MARKERS, args.resume, args.overwrite, RUN_OUTPUTS, "pmjax train")
-    datasets = _datasets(args, cfg)
-    train_ds = datasets("train")
-    if len(train_ds) == 0:
-        raise DataError(f"{train_ds_root(args, out)}: no train scenes in its index.json")
-    val_ds = datasets("val")
+    root = _data_root(args, cfg, "pmjax train", ("train", "val"))
+    train_ds = split_dataset(root, cfg, "train")
+    val_ds = split_dataset(root, cfg, "val", why=" (train validates on the val split, never on "
+                           "training scenes)")
+    say(f"pmjax train: {len(train_ds)} train / {len(val_ds)} val scenes from {root}")
     train_loader = _loader(train_ds, cfg, shuffle=True)
-    val_loader = _loader(val_ds if len(val_ds) else train_ds, cfg, False, cfg.eval.batch_size)
+    val_loader = _loader(val_ds, cfg, False, cfg.eval.batch_size)
     trainer = _trainer(cfg, len(train_loader))
     ck = Checkpointer(out / "checkpoints", keep_best=cfg.train.keep_best)
     start_epoch = start_batch = 0
@@ -231,55 +207,63 @@ def _cmd_train(args, cfg) -> int:
         if ck.candidates():
             meta = ck.restore_newest(trainer)
             start_epoch, start_batch = meta["epoch"], meta["batch_in_epoch"]
-            print(f"pmjax: resumed at step {meta['step']}, epoch {start_epoch} from "
-                  f"{meta['restored_from']}")
+            say(f"pmjax train: resumed from {meta['restored_from']} at step {meta['step']}, "
+                f"epoch {start_epoch}, batch {start_batch}")
         else:
             meta = {"step": 0}
-            print(f"pmjax: --resume: no checkpoint in {ck.directory}; starting at step 0")
+            say(f"pmjax train: --resume: no checkpoint in {ck.directory}; starting at step 0")
         if main_process:
-            dropped = truncate_log(out / "metrics.jsonl", meta["step"])
+            dropped = truncate_log(out / LOG_NAME, meta["step"])
             if dropped:
-                print(f"pmjax: dropped {dropped} log rows after step {meta['step']} from "
-                      f"{out / 'metrics.jsonl'}")
+                say(f"pmjax train: dropped {dropped} log rows after step {meta['step']} from "
+                    f"{out / LOG_NAME}")
         if start_epoch >= cfg.train.epochs:
-            print(f"pmjax: the run in {out} is complete (epoch {start_epoch} of "
-                  f"{cfg.train.epochs}); nothing to train")
+            say(f"pmjax train: the run in {out} is complete (epoch {start_epoch} of "
+                f"{cfg.train.epochs}); nothing to train")
             ck.close()
             return 0
     if main_process:
-        write_atomic(out / "config.json", json.dumps(config_to_dict(cfg), indent=1))
+        write_atomic(out / CONFIG_NAME, json.dumps(config_to_dict(cfg), indent=1))
     val = fit(trainer, train_loader, out, val_loader, ck, start_epoch, start_batch,
-              progress=not args.no_progress)
+              progress=not args.no_progress, echo=say)
     ck.close()
-    plot_learning_curve(out / "metrics.jsonl", out / "learning_curve.png")
+    if not main_process:
+        return 0
+    write_atomic(out / METRICS_NAME, json.dumps(val, indent=1) + "\n")
+    plot_learning_curve(out / LOG_NAME, out / CURVE_NAME, title=f"{out.name}: learning curve "
+                        f"(pmjax, {cfg.name})")
     _plots(trainer, val_loader, out / "plots", cfg.eval.plot_scenes)
-    print(json.dumps(val, indent=1))
+    print(metrics_table(f"pmjax train: validation metrics after step {trainer.step_count} "
+                        f"({len(val_ds)} val scenes; {out / METRICS_NAME})", val))
     return 0
 
 
 def _restored_split(args, cfg):
-    """The (out dir, loader over --split, restored trainer) that eval and predict share, or
-    None when the split holds no scenes (reported)."""
+    """The (out dir, loader over --split, restored trainer, scene count) that eval and predict
+    share."""
+    from pmcore.rundata import split_dataset
+
     out = Path(args.out).resolve()
     _ckpt_dir(args)  # before any data is written into --out
-    ds = _datasets(args, cfg)(args.split)
-    if len(ds) == 0:
-        raise DataError(f"{train_ds_root(args, out)}: no {args.split} scenes in its index.json")
+    ds = split_dataset(_data_root(args, cfg, f"pmjax {args.cmd}", (args.split,)), cfg,
+                       args.split)
     loader = _loader(ds, cfg, False, cfg.eval.batch_size)
     trainer = _trainer(cfg, 1)
     _restore(trainer, args)
-    return out, loader, trainer
+    return out, loader, trainer, len(ds)
 
 
 def _cmd_eval(args, cfg) -> int:
+    from pmcore.rundata import metrics_table
     from pmjax.train import evaluate
 
-    out, loader, trainer = _restored_split(args, cfg)
+    out, loader, trainer, n = _restored_split(args, cfg)
     metrics = evaluate(trainer, loader, progress=not args.no_progress)
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"eval_{args.split}.json").write_text(json.dumps(metrics, indent=1))
+    path = out / f"eval_{args.split}.json"
+    path.write_text(json.dumps(metrics, indent=1) + "\n")
     _plots(trainer, loader, out / "plots", cfg.eval.plot_scenes)
-    print(json.dumps(metrics, indent=1))
+    print(metrics_table(f"pmjax eval: {args.split} metrics ({n} scenes; {path})", metrics))
     return 0
 
 
@@ -289,7 +273,7 @@ def _cmd_predict(args, cfg) -> int:
 
     from pmjax.submission import to_global, write_submission
 
-    out, loader, trainer = _restored_split(args, cfg)
+    out, loader, trainer, _ = _restored_split(args, cfg)
     rows = []
     for batch in tqdm(loader.epoch(0), total=len(loader), disable=args.no_progress):
         pred = jax.device_get(trainer.predict(batch))
@@ -298,7 +282,7 @@ def _cmd_predict(args, cfg) -> int:
             rows.append((batch["scenario_id"][b], batch["focal_track_id"][b], traj[b],
                          pred["pi"][b]))
     path = write_submission(out / "submission.parquet", rows)
-    print(f"pmjax: wrote {len(rows)} scenario predictions to {path}")
+    print(f"pmjax predict: wrote {len(rows)} scenario predictions to {path}")
     return 0
 
 
@@ -315,10 +299,6 @@ def _cmd_info(args, cfg) -> int:
         Path(args.json).write_text(text)
     print(text)
     return 0
-
-
-def train_ds_root(args, out: Path) -> Path:
-    return out / "data" / "processed" if args.synthetic else Path(args.data)
 
 
 def _cmd_stream(args, cfg) -> int:
@@ -344,9 +324,9 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
+    args = _parser(argv).parse_args(argv)  # before any heavy import: --help answers at once
     from pmcore.config import load_config
 
-    args = _parser().parse_args(argv)
     if args.cmd != "info":
         from pmjax.compile_cache import enable_compile_cache
         from pmjax.host import tune_host

@@ -189,15 +189,25 @@ def evaluate(trainer: Trainer, loader, epoch: int = 0, progress: bool = False) -
     from tqdm import tqdm
 
     acc = MetricAccumulator()
-    losses = []
     for batch in tqdm(loader.epoch(epoch), total=len(loader), desc="eval", disable=not progress,
                       leave=False):
         out = jax.device_get(trainer.predict(batch))
         acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], trainer.cfg.eval)
-        losses.append(float(out["loss"]))
-    result = {k: acc.sums[k] / max(acc.counts[k], 1) for k in acc.sums}
-    result["val_loss"] = float(np.mean(losses)) if losses else float("nan")
+        # the clip loss of the batch, once per scene: the mean over scenes, as pmtorch
+        acc.add({"val_loss": np.full(out["y_hat"].shape[0], float(out["loss"]))})
+    result = acc.compute()
+    result.setdefault("val_loss", float("nan"))
     return result
+
+
+# XLA's SlowCompilationAlarm logs "Very slow compile? If you want to file a bug ..." between
+# asterisks when one compilation takes over 2 minutes (a fixed timer in
+# xla/service/slow_operation_alarm.cc, no flag sets it); on a small CPU the first train step
+# can take that long, so the line printed before it says what the notice means.
+COMPILE_NOTE = ("pmjax train: compiling the train step (once per run, or loaded with "
+                "--compile-cache); minutes on a small CPU. XLA's 'Very slow compile? If you "
+                "want to file a bug ...' notice after 2 min is a timer, not an error: the "
+                "compile goes on.")
 
 
 def check_finite_step(step: int, metrics: dict, batch: dict) -> None:
@@ -222,37 +232,49 @@ def check_finite_eval(step: int, metrics: dict) -> None:
 
 
 def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=None,
-        start_epoch: int = 0, start_batch: int = 0, progress: bool = True) -> dict:
-    """Epochs of train steps with JSONL logging (`<out>/metrics.jsonl`), checkpoints every
-    `train.ckpt_every_steps` and at each epoch end, validation + best-k every
-    `train.eval_every_epochs`. Resumes at (start_epoch, start_batch); returns the last
-    validation metrics. A non-finite loss, gradient norm or validation metric raises
-    NonFiniteError before it is logged or checkpointed."""
+        start_epoch: int = 0, start_batch: int = 0, progress: bool = True, echo=None) -> dict:
+    """Epochs of train steps with JSONL logging (`<out>/log.jsonl`, pmcore.rundata: train rows
+    at step 1, every `train.log_every` steps and at each epoch's last step, "split": "train";
+    validation rows "split": "val"), checkpoints every `train.ckpt_every_steps` and at each
+    epoch end, validation + best-k every `train.eval_every_epochs`; each validation is printed
+    as one line (pmcore.rundata.val_summary) through `echo` (default print, on process 0).
+    Resumes at (start_epoch, start_batch); returns the last validation metrics. A non-finite
+    loss, gradient norm or validation metric raises NonFiniteError before it is logged or
+    checkpointed."""
+    import time
     from pathlib import Path
     from tqdm import tqdm
 
+    from pmcore.rundata import LOG_NAME, val_summary
     from pmjax.optim import lr_at_epoch
 
     t = trainer.cfg.train
-    log = JsonlLog(Path(out_dir) / "metrics.jsonl")
+    log = JsonlLog(Path(out_dir) / LOG_NAME)
+    if echo is None:
+        echo = print if jax.process_index() == 0 else (lambda *a, **k: None)
     # "rbg" keys: the dropout masks of the train step compile about 3x faster on CPU than with
     # the default threefry (pmjax bench --prng rbg); the stream is still a pure function of the seed.
     rng = jax.random.key(t.seed, impl="rbg")
     last_val: dict = {}
-    done = False
+    done, first = False, True
     for epoch in range(start_epoch, t.epochs):
         lr = float(lr_at_epoch(t, epoch))
         bar = tqdm(train_loader.epoch(epoch), total=len(train_loader), desc=f"epoch {epoch}",
                    disable=not progress or jax.process_index() != 0)
+        t0 = time.perf_counter()
         for i, batch in enumerate(bar):
             if epoch == start_epoch and i < start_batch:
                 continue
+            if first:
+                echo(COMPILE_NOTE)
+                first = False
             metrics = trainer.step(batch, rng)
             step = trainer.step_count
             check_finite_step(step, metrics, batch)
-            if step % max(t.log_every, 1) == 0 or i == len(train_loader) - 1:
+            if step % max(t.log_every, 1) == 0 or step == 1 or i == len(train_loader) - 1:
                 row = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                log.write({"step": step, "epoch": epoch, "lr": lr, **row})
+                log.write({"step": step, "epoch": epoch, "split": "train", "lr": lr, **row,
+                           "time_s": time.perf_counter() - t0})
                 bar.set_postfix(loss=f"{row['loss']:.3f}", ade=f"{row['minADE6']:.2f}")
             if checkpointer and t.ckpt_every_steps and step % t.ckpt_every_steps == 0:
                 checkpointer.save(trainer, epoch, i + 1)
@@ -268,7 +290,8 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
                                         == 0) or last_epoch):
             last_val = evaluate(trainer, val_loader, progress=progress)
             check_finite_eval(trainer.step_count, last_val)
-            log.write({"step": trainer.step_count, "epoch": epoch, **last_val})
+            log.write({"step": trainer.step_count, "epoch": epoch, "split": "val", **last_val})
+            echo(val_summary("pmjax train", trainer.step_count, epoch, last_val))
             if checkpointer:
                 checkpointer.save(trainer, epoch + 1, 0, metrics=last_val, best=True)
         if done:

@@ -1,8 +1,8 @@
 """`pmtorch`: train, evaluate, predict and inspect the PyTorch twin.
 
     pmtorch train   --config NAME [--set k=v ...] (--data DIR | --synthetic N) --out DIR
-                    [--device auto|npu|cuda|cpu] [--resume [CKPT] | --overwrite] [--json [FILE]]
-                    [--quiet] [--threads N]
+                    [--resume | --overwrite] [--no-progress] [--device auto|npu|cuda|cpu]
+                    [--json [FILE]] [--quiet] [--threads N]
     pmtorch eval    [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
                     [--split val] [--json [FILE]]
     pmtorch predict [--checkpoint CKPT] [--config NAME] (--data DIR | --synthetic N) --out DIR
@@ -13,13 +13,20 @@
     pmtorch stream  --config NAME [--set k=v ...] [--ckpt CKPT] --scenario DIR --out DIR
                     [--device ...] [--json [FILE]] (pmcore.replay.add_stream_arguments flags)
 
+The same flags, folders and files as `pmjax` (pmcore.rundata): --data is a preprocessed folder
+(index.json) or a raw AV2 folder <raw>/<split>/<id>/... (preprocessed once into
+<out>/data/processed, the split taken from the folder); --synthetic N writes N train and N//4
+val and test scenes under <out>/data. Training needs a val split and writes <out>/log.jsonl,
+<out>/metrics.json (printed as a table), <out>/config.json, <out>/learning_curve.png, scene
+plots under <out>/plots and checkpoints under <out>/checkpoints.
+
 Data parallel training: `torchrun --nproc-per-node N -m pmtorch train ...` (hccl on NPU, nccl on
 CUDA, gloo on CPU). Exit status 2 for a usage or data error, with the reason in one line on
 stderr (pmcore.errors; --debug or PM_DEBUG=1 for the traceback).
 
 An output folder belongs to one run (pmcore.rundir): a command holds <out>/.lock while it
 writes, and `train` into a folder that holds a run needs --resume (continue from the newest
-intact checkpoint, or from CKPT; the log is cut back to its step) or --overwrite (start again).
+intact checkpoint; the log is cut back to its step) or --overwrite (start again).
 """
 
 from __future__ import annotations
@@ -36,9 +43,6 @@ from pmcore.errors import add_debug_flag, cli_main, positive_int
 
 __all__ = ["main", "build_parser"]
 
-# what makes a folder a run's, and what --overwrite removes (the data caches stay)
-RUN_MARKERS = ("checkpoints", "log.jsonl")
-RUN_OUTPUTS = ("checkpoints", "log.jsonl", "learning_curve.png", "plots")
 
 
 def _emit(args, obj: dict) -> None:
@@ -155,46 +159,67 @@ def _train(args) -> int:
     main = int(os.environ.get("RANK", "0")) == 0
     with _lock(out, "pmtorch train", main):
         if main:
+            from pmcore.rundata import RUN_MARKERS, RUN_OUTPUTS
             from pmcore.rundir import claim_run_dir
 
-            claim_run_dir(out, RUN_MARKERS, args.resume is not None, args.overwrite,
-                          RUN_OUTPUTS, "pmtorch train")
+            claim_run_dir(out, RUN_MARKERS, args.resume, args.overwrite, RUN_OUTPUTS,
+                          "pmtorch train")
         return _train_locked(args, cfg, out)
 
 
 def _train_locked(args, cfg, out: Path) -> int:
     import torch
 
-    from pmtorch.data import prepare_data, split_dataset
+    from pmcore.config import config_to_dict
+    from pmcore.rundata import (CONFIG_NAME, LOG_NAME, METRICS_NAME, metrics_table,
+                                split_dataset)
+    from pmcore.rundir import write_atomic
+    from pmtorch.data import prepare_data
     from pmtorch.info import param_counts
     from pmtorch.model import build_model
     from pmtorch.train import DistInfo, fit, init_distributed
 
     info = init_distributed(args.device)
     say = print if info.main and not args.quiet else (lambda *a, **k: None)
-    say(info.message)
-    root = prepare_data(cfg, out, args.data, args.synthetic, info.main, not args.quiet)
+    say(f"pmtorch train: {info.message}; {getattr(args, 'threads_note', '')}")
+    root = prepare_data(cfg, out, args.data, args.synthetic, info.main, _progress(args),
+                        "pmtorch train", need=("train", "val"))
     train_ds = split_dataset(root, cfg, "train")
-    val_ds = split_dataset(root, cfg, "val", fallback="train")
-    say(f"{len(train_ds)} train / {len(val_ds)} val scenes from {root}")
+    val_ds = split_dataset(root, cfg, "val", why=" (train validates on the val split, never "
+                           "on training scenes)")
+    say(f"pmtorch train: {len(train_ds)} train / {len(val_ds)} val scenes from {root}")
     torch.manual_seed(cfg.train.seed + info.rank)
     model = build_model(cfg, seed=cfg.train.seed)
     counts = param_counts(model)
-    say(f"parameters: {counts['trainable']:,} trainable, {counts['frozen']:,} frozen")
+    say(f"pmtorch train: parameters: {counts['trainable']:,} trainable, "
+        f"{counts['frozen']:,} frozen")
+    if info.main:
+        write_atomic(out / CONFIG_NAME, json.dumps(config_to_dict(cfg), indent=1))
     res = fit(model, cfg, _loader(train_ds, cfg, info, True), _loader(val_ds, cfg, info, False),
-              out, info, resume=args.resume, progress=not args.quiet, echo=say)
+              out, info, resume="latest" if args.resume else None, progress=_progress(args),
+              echo=say)
     if info.world > 1:
         torch.distributed.destroy_process_group()
+    if res.get("complete") or not info.main:
+        return 0
     plots = _plots(model, cfg, _loader(val_ds, cfg, DistInfo(device=info.device), False), out,
-                   cfg.eval.plot_scenes) if info.main else []
-    final = res["history"][-1] if res["history"] else {}
-    if info.main:
-        _emit(args, {"command": "train", "device": info.message, "world": info.world,
-                     "steps": res["step"], "best_checkpoint": res["best"],
-                     "last_checkpoint": str(out / "checkpoints" / "last"),
-                     "metrics": final, "history": res["history"], "params": counts,
-                     "plots": plots, "log": str(out / "log.jsonl")})
+                   cfg.eval.plot_scenes)
+    final = {k: v for k, v in res["history"][-1].items() if k not in ("step", "epoch", "split")}
+    write_atomic(out / METRICS_NAME, json.dumps(final, indent=1) + "\n")
+    if not args.quiet:
+        print(metrics_table(f"pmtorch train: validation metrics after step {res['step']} "
+                            f"({len(val_ds)} val scenes; {out / METRICS_NAME})", final))
+    _emit(args, {"command": "train", "device": info.message, "world": info.world,
+                 "steps": res["step"], "best_checkpoint": res["best"],
+                 "last_checkpoint": str(out / "checkpoints" / "last"),
+                 "metrics": final, "history": res["history"], "params": counts,
+                 "plots": plots, "log": str(out / LOG_NAME)})
     return 0
+
+
+def _progress(args) -> bool:
+    return not (args.quiet or getattr(args, "no_progress", False))
+
 
 def _restored_split(args):
     """What eval and predict share: (info, restored model, cfg, out dir, dataset of --split),
@@ -206,7 +231,8 @@ def _restored_split(args):
         return None
     model, cfg = _model_from(args, info)
     out = Path(args.out)
-    root = prepare_data(cfg, out, args.data, args.synthetic, True, not args.quiet)
+    root = prepare_data(cfg, out, args.data, args.synthetic, True, _progress(args),
+                        f"pmtorch {args.command}", need=(args.split,))
     return info, model, cfg, out, split_dataset(root, cfg, args.split)
 
 
@@ -230,10 +256,16 @@ def _eval(args) -> int:
     if setup is None:
         return 0
     info, model, cfg, out, ds = setup
+    from pmcore.rundata import metrics_table
+
     metrics = evaluate(model, _loader(ds, cfg, info, False).epoch(0), cfg, info)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"eval_{args.split}.json"
+    path.write_text(json.dumps(metrics, indent=1) + "\n")
     if not args.quiet:
-        print(info.message)
-        print(" ".join(f"{k}={v:.4f}" for k, v in metrics.items()))
+        print(f"pmtorch eval: {info.message}")
+        print(metrics_table(f"pmtorch eval: {args.split} metrics ({len(ds)} scenes; {path})",
+                            metrics))
     plots = _plots(model, cfg, _loader(ds, cfg, info, False), out, cfg.eval.plot_scenes)
     _emit(args, {"command": "eval", "split": args.split, "scenes": len(ds), "metrics": metrics,
                  "plots": plots, "device": info.message})
@@ -253,7 +285,7 @@ def _predict(args) -> int:
         add_predictions(predictions, batch, run_clip(model, batch))
     path = write_submission(predictions, out / "submission.parquet")
     if not args.quiet:
-        print(f"wrote {len(predictions)} scenario predictions to {path}")
+        print(f"pmtorch predict: wrote {len(predictions)} scenario predictions to {path}")
     _emit(args, {"command": "predict", "split": args.split, "scenes": len(predictions),
                  "submission": str(path), "device": info.message})
     return 0
@@ -310,7 +342,10 @@ def _bench(args) -> int:
 COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info,
             "bench": _bench, "stream": _stream}
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(argv=None) -> argparse.ArgumentParser:
+    """The parser; with `argv`, the `stream` flags are added only when argv names `stream`
+    (pmcore.replay imports av2 and through it torch: `--help` and the other commands stay
+    fast)."""
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
                                 epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS",
                                                         "TORCH_DEVICE_BACKEND_AUTOLOAD",
@@ -331,34 +366,35 @@ def build_parser() -> argparse.ArgumentParser:
                            help="train on N synthetic scenes")
             s.add_argument("--out", required=True, help="output directory")
             s.add_argument("--device", default="auto", choices=["auto", "npu", "cuda", "cpu"])
-            s.add_argument("--quiet", action="store_true")
+            s.add_argument("--quiet", action="store_true", help="print nothing but errors")
+            s.add_argument("--no-progress", action="store_true", help="no progress bars")
             s.add_argument("--threads", type=int, default=0,
-                           help="CPU threads for torch (0: torch's default; 1 is much faster "
-                                "when the cores are shared with other work)")
+                           help="torch intra-op CPU threads (0: OMP_NUM_THREADS if set, "
+                                "else the cores of this process's CPU set less one for the "
+                                "batch loader, 1 on 2 cores or fewer; pmtorch.device."
+                                "cpu_threads)")
 
     t = sub.add_parser("train", help="train (torchrun for data parallelism)")
     common(t)
     again = t.add_mutually_exclusive_group()
-    again.add_argument("--resume", nargs="?", const="latest", default=None, metavar="CKPT",
-                       help="continue the run in --out from its newest intact checkpoint, or "
-                            "from CKPT")
+    again.add_argument("--resume", action="store_true",
+                       help="continue the run in --out from its newest intact checkpoint")
     again.add_argument("--overwrite", action="store_true",
                        help="replace the run in --out (its checkpoints, log and plots are "
                             "deleted first)")
     for name, split in (("eval", "val"), ("predict", "test")):
         s = sub.add_parser(name, help=f"{name} on a split (default {split})")
         common(s)
-        s.add_argument("--checkpoint", default=None,
+        s.add_argument("--checkpoint", "--ckpt", dest="checkpoint", default=None,
                        help="pmtorch checkpoint (default: best, else last, in --out/checkpoints)")
         s.add_argument("--split", default=split)
     common(sub.add_parser("info", help="parameter counts per top-level module"), data=False)
-    from pmcore.bench import add_bench_arguments
+    from pmcore.bench_args import add_bench_arguments
 
     b = sub.add_parser("bench", help="throughput, latency, LLM block rate")
     add_bench_arguments(b)
     b.add_argument("--threads", type=int, default=0,
                    help="torch intra-op threads (0: every core of this process's CPU set)")
-    from pmcore.replay import add_stream_arguments
 
     st = sub.add_parser("stream", help="replay a raw AV2 scenario through the online path: "
                         "per-step latency, predictions.jsonl, an animation (pmcore.replay)")
@@ -371,7 +407,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "default)")
     st.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
                     help="write the summary as JSON to FILE (stdout without FILE)")
-    add_stream_arguments(st)
+    if argv is None or "stream" in argv:
+        from pmcore.replay import add_stream_arguments
+        add_stream_arguments(st)
     return p
 
 def main(argv=None) -> int:
@@ -380,11 +418,15 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv).parse_args(argv)
     from pmcore.malloc import tune_malloc
 
     tune_malloc()  # freed tensors stay in the heap (pmcore/malloc.py); PM_MALLOC_TUNE=0: off
-    if getattr(args, "threads", 0) > 0:
+    if args.command in ("train", "eval", "predict"):
+        from pmtorch.device import set_cpu_threads
+
+        args.threads_note = set_cpu_threads(args.threads)  # 0: pmtorch.device.cpu_threads
+    elif getattr(args, "threads", 0) > 0:
         import torch
 
         torch.set_num_threads(args.threads)

@@ -17,13 +17,46 @@ from pmcore.cpu import warn_bf16
 from pmcore.errors import UserError
 
 __all__ = ["DeviceError", "npu_status", "select_device", "distributed_backend", "llm_autocast",
-           "device_for_rank", "emulated_bf16_warning"]
+           "device_for_rank", "emulated_bf16_warning", "cpu_threads", "set_cpu_threads"]
 
 _NPU_FIX = ("install torch-npu matching torch 2.13 (`pip install 'pangumotion[npu]'`) and source "
             "the CANN toolkit (`source /usr/local/Ascend/ascend-toolkit/set_env.sh`), or pass "
             "--device cpu / --device cuda")
 
 _npu_cache: tuple[bool, str] | None = None
+
+
+def cpu_threads(requested: int = 0) -> tuple[int, str]:
+    """(torch intra-op threads, why) for the CLI's train / eval / predict.
+
+    `requested` > 0 is taken as is, and so is OMP_NUM_THREADS when set. Otherwise: the cores
+    of this process's CPU set less one, and 1 on a CPU set of 2 cores or fewer. The batch
+    loader prefetches in a thread of its own, and torch's OpenMP threads spin while they wait
+    for each other at every parallel region: a team of as many threads as cores then loses
+    each region to whichever thread is descheduled for the loader or another process. On a
+    shared 2-core machine that made the demo's train step about 8x slower with 2 threads than
+    with 1 (docs/PERFORMANCE.md, "pmtorch CPU threads").
+    """
+    if requested > 0:
+        return requested, "--threads"
+    if os.environ.get("OMP_NUM_THREADS"):
+        return torch.get_num_threads(), "OMP_NUM_THREADS"
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores = os.cpu_count() or 1
+    if cores <= 2:
+        return 1, (f"{cores} core{'s' if cores != 1 else ''}: more threads would spin-wait "
+                   "against the batch loader and other work")
+    return cores - 1, f"{cores} cores, one left to the batch loader"
+
+
+def set_cpu_threads(requested: int = 0) -> str:
+    """Applies cpu_threads(requested); returns a one-line description."""
+    n, why = cpu_threads(requested)
+    if n != torch.get_num_threads():
+        torch.set_num_threads(n)
+    return f"{n} CPU thread{'s' if n != 1 else ''} ({why})"
 
 
 class DeviceError(UserError, RuntimeError):

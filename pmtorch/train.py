@@ -23,6 +23,7 @@ from torch import nn
 from pmcore.contract import model_arrays
 from pmcore.errors import NonFiniteError
 from pmcore.metrics import MetricAccumulator, forecast_metric_values
+from pmcore.rundata import LOG_NAME, val_summary
 from pmcore.rundir import truncate_log
 
 from .checkpoint import (BestK, CheckpointError, restore_newest, resume_candidates, save_last,
@@ -118,14 +119,16 @@ def train_step(runner: nn.Module, optimizer, batch: dict, cfg, info: DistInfo | 
     arrays = _arrays(batch, info.device)
     dens = _global_denominators(arrays, cfg, info.world)
     optimizer.zero_grad(set_to_none=True)
-    loss, parts, _ = runner(arrays, dens)
+    loss, parts, out = runner(arrays, dens)
     loss.backward()
     params = [p for g in optimizer.param_groups for p in g["params"]]
     norm = clip_gradients(params, cfg.train.grad_clip)
     optimizer.step()
-    row = {"loss": loss.detach(), "reg": sum(p["reg"].detach() for p in parts),
-           "cls": sum(p["cls"].detach() for p in parts),
-           "others": sum(p["others"].detach() for p in parts)}
+    # the log row's names are pmjax's (pmjax.train._train_step)
+    row = {"loss": loss.detach(), "reg_loss": sum(p["reg"].detach() for p in parts),
+           "cls_loss": sum(p["cls"].detach() for p in parts),
+           "others_reg_loss": sum(p["others"].detach() for p in parts),
+           **_batch_metrics(out, arrays["target"][-1][:, 0])}
     vals = torch.stack([torch.as_tensor(v, dtype=_reduce_dtype(info.device), device=info.device)
                         for v in row.values()])
     if info.world > 1:
@@ -134,6 +137,27 @@ def train_step(runner: nn.Module, optimizer, batch: dict, cfg, info: DistInfo | 
     out = dict(zip(row, vals.tolist()))
     out["grad_norm"] = norm
     return out
+
+
+@torch.no_grad()
+def _batch_metrics(out: dict, y: torch.Tensor) -> dict:
+    """minADE6 / minFDE6 of the focal agent (all K modes) on a train batch, mean over B."""
+    d = torch.linalg.vector_norm(out["y_hat"].detach() - y[:, None], dim=-1)   # (B, K, F)
+    return {"minADE6": d.mean(-1).min(-1).values.mean(),
+            "minFDE6": d[..., -1].min(-1).values.mean()}
+
+
+@torch.no_grad()
+def _eval_clip(model, batch: dict, device) -> tuple[dict, float | None]:
+    """Eval-mode clip: (the last frame's outputs as numpy, the clip loss, None without
+    targets). With targets it is clip_loss's forward (its outputs are run_clip's: in eval mode a
+    model without streams reads nothing of the earlier frames)."""
+    if "target" not in batch:
+        return run_clip(model, batch, device), None
+    model.eval()
+    loss, _, out = clip_loss(model, _arrays(batch, device), model.cfg)
+    return {k: v.float().cpu().numpy() for k, v in out.items() if torch.is_tensor(v)}, \
+        float(loss)
 
 
 @torch.no_grad()
@@ -153,21 +177,26 @@ def evaluate(model, batches, cfg, info: DistInfo | None = None, on_batch=None) -
     info = info or DistInfo()
     acc = MetricAccumulator()
     for batch in batches:
-        out = run_clip(model, batch, info.device)
+        out, loss = _eval_clip(model, batch, info.device)
         if on_batch is not None:
             on_batch(batch, out)
         if "target" in batch:
             acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], cfg.eval)
+            # the clip loss of the batch, once per scene: the mean over scenes, as pmjax
+            acc.add({"val_loss": np.full(out["y_hat"].shape[0], loss)})
     if info.world > 1:  # the same names on every rank, even one that saw no target
         K, F_ = cfg.model.num_modes, cfg.data.future_steps
-        names = sorted(forecast_metric_values(np.zeros((1, K, F_, 2)), np.zeros((1, K)),
-                                              np.zeros((1, F_, 2)), cfg.eval))
+        names = sorted([*forecast_metric_values(np.zeros((1, K, F_, 2)), np.zeros((1, K)),
+                                                np.zeros((1, F_, 2)), cfg.eval), "val_loss"])
         arr = np.array([[acc.sums.get(n, 0.0) for n in names],
                         [acc.counts.get(n, 0) for n in names]], np.float64)
         t = torch.from_numpy(arr).to(device=info.device, dtype=_reduce_dtype(info.device))
         dist.all_reduce(t)
         acc = MetricAccumulator.from_state(names, t.cpu().numpy())
-    return acc.compute()
+    result = acc.compute()
+    if "minADE6" in result:
+        result.setdefault("val_loss", float("nan"))
+    return result
 
 
 class JsonlLog:
@@ -221,7 +250,8 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
     (then the others of its folder if it is damaged); the log is cut back to the restored step.
     A non-finite loss, gradient norm or validation metric raises NonFiniteError before it is
     logged or checkpointed.
-    Returns {"step", "epoch", "history": [eval rows], "best": path or None}.
+    Returns {"step", "epoch", "history": [eval rows], "best": path or None}, and "complete":
+    True (nothing trained) when the restored checkpoint is at the end of the last epoch.
     """
     info = info or DistInfo()
     tc = cfg.train
@@ -229,7 +259,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
     runner = wrap_model(model, info)
     opt = make_optimizer(model, tc)
     out = Path(out_dir) if out_dir is not None else None
-    log = JsonlLog(out / "log.jsonl" if out is not None and info.main else None)
+    log = JsonlLog(out / LOG_NAME if out is not None and info.main else None)
     best = BestK(out / "checkpoints", tc.keep_best) if out is not None and info.main else None
     step, start_epoch, skip = 0, 0, 0
     if resume is not None:
@@ -238,13 +268,21 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
             used, side = restore_newest(candidates, model, opt)
             step = int(side.get("step", 0))
             start_epoch, skip = int(side.get("epoch", 0)), int(side.get("batch_in_epoch", 0))
-            echo(f"resumed from {used} at step {step}, epoch {start_epoch}, batch {skip}")
+            echo(f"pmtorch train: resumed from {used} at step {step}, epoch {start_epoch}, "
+                 f"batch {skip}")
         else:
-            echo(f"--resume: no checkpoint in {out / 'checkpoints'}; starting at step 0")
+            echo(f"pmtorch train: --resume: no checkpoint in {out / 'checkpoints'}; starting "
+                 "at step 0")
         if log.path is not None:
             dropped = truncate_log(log.path, step)
             if dropped:
-                echo(f"dropped {dropped} log rows after step {step} from {log.path}")
+                echo(f"pmtorch train: dropped {dropped} log rows after step {step} from "
+                     f"{log.path}")
+        if start_epoch >= tc.epochs:
+            echo(f"pmtorch train: the run in {out} is complete (epoch {start_epoch} of "
+                 f"{tc.epochs}); nothing to train")
+            return {"step": step, "epoch": start_epoch, "history": [], "best": None,
+                    "complete": True}
 
     def meta(epoch, pos):
         return {"step": step, "epoch": epoch, "batch_in_epoch": pos, "data_seed": tc.seed,
@@ -270,8 +308,8 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
             _check_step(step, row, batch)
             if bar is not None:
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
-            if step % max(tc.log_every, 1) == 0 or step == 1:
-                log.write({"step": step, "epoch": epoch, "lr": lr, **row,
+            if step % max(tc.log_every, 1) == 0 or step == 1 or pos == len(train_loader):
+                log.write({"step": step, "epoch": epoch, "split": "train", "lr": lr, **row,
                            "time_s": time.perf_counter() - t0})
             if info.main and out is not None and tc.ckpt_every_steps and \
                     step % tc.ckpt_every_steps == 0:
@@ -291,11 +329,10 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
             if bad:
                 raise NonFiniteError(f"validation after train step {step}: non-finite {bad}; "
                                      "training stops here and no best checkpoint holds this step")
-            row = {"step": step, "epoch": epoch, **metrics}
+            row = {"step": step, "epoch": epoch, "split": "val", **metrics}
             history.append(row)
             log.write(row)
-            echo(" ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
-                          for k, v in row.items()))
+            echo(val_summary("pmtorch train", step, epoch, metrics))
             if best is not None and "minADE6" in metrics:
                 best.consider(metrics["minADE6"], f"step{step:08d}", model, opt,
                               {**meta(next_epoch, finished if next_epoch == epoch else 0),
@@ -308,8 +345,10 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
     if info.main and out is not None and log.path is not None and log.path.exists():
         try:
             from pmcore.viz import plot_learning_curve
-            plot_learning_curve(log.path, out / "learning_curve.png")
+            plot_learning_curve(log.path, out / "learning_curve.png",
+                                title=f"{out.resolve().name}: learning curve (pmtorch, "
+                                      f"{cfg.name})")
         except ValueError as e:
-            echo(f"no learning curve: {e}")
+            echo(f"pmtorch train: no learning curve: {e}")
     return {"step": step, "epoch": epoch, "history": history,
             "best": str(best.best) if best is not None and best.best else None}

@@ -84,20 +84,24 @@ def test_synthetic_zero_is_a_usage_error(twin, tmp_path, capsys):
     _one_line_error(capsys.readouterr().err, "--synthetic", ">= 1")
 
 
-def test_pmjax_data_folder_errors(tmp_path, capsys):
+@pytest.mark.parametrize("twin", ["pmjax", "pmtorch"])
+def test_data_folder_errors(twin, tmp_path, capsys):
+    """The same refusals in both twins; a raw folder without a val split is refused before
+    anything is preprocessed (training scenes are never used as validation)."""
     empty, raw = tmp_path / "empty", tmp_path / "raw"
     empty.mkdir()
     from pmcore.synthetic import write_synthetic
     write_synthetic(raw, 1, seed=0, split="train")
+    run = _pmjax if twin == "pmjax" else _pmtorch
     cases = [(tmp_path / "missing", "no such directory"),
              (empty, "no index.json and no scenario_*.parquet"),
-             (raw, "1 raw AV2 scenarios and no index.json")]
+             (raw, "no val scenes (1 train)")]
     for folder, what in cases:
-        assert _pmjax(["train", "--config", "tiny", "--data", str(folder),
-                       "--out", str(tmp_path / "out")]) == 2
+        assert run(["train", "--config", "tiny", "--data", str(folder),
+                    "--out", str(tmp_path / "out")]) == 2
         line = _one_line_error(capsys.readouterr().err, f"--data {folder}", what)
         if folder == raw:
-            assert "pmcore preprocess" in line          # what to do
+            assert "<raw>/val/<scenario_id>/" in line and "never on training scenes" in line
     assert not (tmp_path / "out").exists()
 
 
@@ -262,8 +266,9 @@ def test_stale_lock_of_a_dead_pid_is_taken_over(tmp_path, capsys):
     assert f"stale lock of pid {dead.pid}" in err and "warning" in err
 
 
-@pytest.mark.parametrize("twin,log", [("pmjax", "metrics.jsonl"), ("pmtorch", "log.jsonl")])
-def test_existing_run_needs_resume_or_overwrite(twin, log, tmp_path, capsys):
+@pytest.mark.parametrize("twin", ["pmjax", "pmtorch"])
+def test_existing_run_needs_resume_or_overwrite(twin, tmp_path, capsys):
+    log = "log.jsonl"
     out = tmp_path / "run"
     out.mkdir()
     (out / log).write_text('{"step": 1, "loss": 1.0}\n')
@@ -398,7 +403,7 @@ def test_torch_nonfinite_loss_stops_before_any_checkpoint(torch_run, tmp_path):
     from pmtorch.train import fit
 
     cfg = load_config("tiny", ["data.batch_size=2", "train.epochs=1"])
-    ds = SceneDataset(torch_run / "synthetic" / "preprocessed", cfg.data, split="train")
+    ds = SceneDataset(torch_run / "data" / "processed", cfg.data, split="train")
     loader = BatchLoader(ds, cfg, batch_size=2, seed=0, shuffle=True)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -540,7 +545,7 @@ def test_jax_cli_resume_after_damage_and_kill(tmp_path, capsys):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         assert _pmjax(argv) == 0
-        log = out / "metrics.jsonl"
+        log = out / "log.jsonl"
         before = _steps(log)
         assert before == [(1, False), (2, False), (2, True)]
         ck = Checkpointer(out / "checkpoints")

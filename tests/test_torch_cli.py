@@ -62,7 +62,7 @@ def test_train_eval_predict(tmp_path):
         assert rep["steps"] == 2 and rep["world"] == 1 and "minADE6" in rep["metrics"]
         assert (run / "learning_curve.png").exists() and len(rep["plots"]) == 1
         last = rep["last_checkpoint"]
-        pre = run / "synthetic" / "preprocessed"
+        pre = run / "data" / "processed"
         ev = tmp_path / "eval.json"
         assert main(["eval", "--checkpoint", last, "--data", str(pre), "--out", str(tmp_path / "e"),
                      "--json", str(ev), "--quiet"]) == 0
@@ -74,6 +74,12 @@ def test_train_eval_predict(tmp_path):
                      "--quiet"]) == 0
         assert json.loads(ev.read_text())["metrics"]["minADE6"] == pytest.approx(
             min(r["minADE6"] for r in rep["history"]), rel=1e-6)
+        # the run's own synthetic test split: predict right after `train --synthetic N`
+        assert main(["predict", "--synthetic", "4", "--out", str(run), "--quiet"]) == 0
+        own = ChallengeSubmission.from_parquet(run / "submission.parquet")
+        test_ids = [e["id"] for e in json.loads((pre / "index.json").read_text())["scenarios"]
+                    if e["split"] == "test"]
+        assert sorted(own.predictions) == sorted(test_ids) and len(test_ids) == 1
         write_synthetic(tmp_path / "test_raw", 2, seed=5, split="test")
         assert main(["predict", "--checkpoint", last, "--data", str(tmp_path / "test_raw"),
                      "--out", str(tmp_path / "p"), "--quiet"]) == 0

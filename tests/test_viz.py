@@ -55,15 +55,65 @@ def test_plot_scene_takes_a_batch_item_and_a_test_sample(tmp_path):
     assert _drawn_fraction(plot_scene(test_sample, path=tmp_path / "t.png", extent=5)) > 0.01
 
 
-def test_plot_learning_curve(tmp_path):
-    log = tmp_path / "metrics.jsonl"
-    lines = [{"step": i, "loss": 5.0 / (1 + i), "epoch": i // 10} for i in range(50)]
-    lines += [{"step": 10 * e, "epoch": e, "minADE6": 2.0 - 0.2 * e} for e in range(5)]
+def _kept_figures(monkeypatch) -> list:
+    """The figures pmcore.viz draws, kept open (plt.close is recorded instead of run)."""
+    import pmcore.viz as viz
+
+    figs = []
+    monkeypatch.setattr(viz.plt, "close", figs.append)
+    return figs
+
+
+def test_plot_scene_legend_and_metre_axes(tmp_path, monkeypatch):
+    figs = _kept_figures(monkeypatch)
+    s = _scene()
+    pred = np.zeros((3, CFG.future_steps, 2))
+    pred[:, :, 0] = np.linspace(0, 10, CFG.future_steps)[None] * np.array([1, 2, 3])[:, None]
+    plot_scene(s, pred=pred, probs=np.array([0.2, 0.5, 0.3]), path=tmp_path / "s.png")
+    (ax,) = figs[0].axes
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    # the modes in the order of their probabilities, each once, after the scene's entries
+    assert labels[-3:] == ["mode 2: p = 0.50", "mode 3: p = 0.30", "mode 1: p = 0.20"]
+    assert "focal history" in labels and "focal ground truth" in labels
+    assert "lane centrelines" in labels and len(labels) == len(set(labels))
+    assert "(m" in ax.get_xlabel() and "(m)" in ax.get_ylabel()
+
+
+def test_plot_learning_curve(tmp_path, monkeypatch):
+    figs = _kept_figures(monkeypatch)
+    run = tmp_path / "my_run"
+    run.mkdir()
+    log = run / "log.jsonl"
+    lines = [{"step": i, "split": "train", "loss": 5.0 / (1 + i), "minADE6": 3.0 - 0.01 * i,
+              "epoch": i // 10} for i in range(1, 50)]
+    lines += [{"step": 10 * e, "epoch": e, "split": "val", "minADE6": 2.0 - 0.2 * e,
+               "val_loss": 4.0 - 0.3 * e} for e in range(1, 5)]
     log.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
     png = plot_learning_curve(log, tmp_path / "curve.png")
     img = mpimg.imread(png)
-    assert img.shape[:2] == (400, 700) and _drawn_fraction(png) > 0.02
-    assert _colour_pixels(png, (0xd6 / 255, 0x27 / 255, 0x28 / 255)) > 20  # tab:red minADE6
+    assert img.shape[:2] == (400, 1000) and _drawn_fraction(png) > 0.02
+    assert _colour_pixels(png, (0xd6 / 255, 0x27 / 255, 0x28 / 255)) > 20  # tab:red val minADE6
+    fig = figs[0]
+    assert fig._suptitle.get_text() == "my_run: learning curve"
+    loss_ax, ade_ax = fig.axes
+    series = {line.get_label(): line.get_xydata() for ax in fig.axes for line in ax.get_lines()}
+    assert set(series) == {"train loss (batch)", "val loss", "train minADE6 (batch)",
+                           "val minADE6"}
+    # validation and training batches are separate series, each of its own rows only
+    np.testing.assert_allclose(series["val minADE6"], [[10 * e, 2.0 - 0.2 * e]
+                                                        for e in range(1, 5)])
+    assert len(series["train minADE6 (batch)"]) == 49
+    assert [t.get_text() for t in ade_ax.get_legend().get_texts()] == [
+        "train minADE6 (batch)", "val minADE6"]
+    assert loss_ax.get_legend() is not None and "(m)" in ade_ax.get_ylabel()
+    # a log of train rows only draws no validation series (old logs: no "split" key)
+    only_train = tmp_path / "train.jsonl"
+    only_train.write_text("\n".join(json.dumps({"step": i, "loss": 1.0, "minADE6": 2.0})
+                                     for i in range(1, 4)) + "\n")
+    plot_learning_curve(only_train, tmp_path / "t.png", title="t")
+    assert {line.get_label() for ax in figs[-1].axes for line in ax.get_lines()} == {
+        "train loss (batch)", "train minADE6 (batch)"}
+    assert _colour_pixels(tmp_path / "t.png", (0xd6 / 255, 0x27 / 255, 0x28 / 255)) == 0
     bad = tmp_path / "bad.jsonl"
     bad.write_text('{"step": 1, "loss": 2}\nnot json\n')
     with pytest.raises(ValueError, match="bad.jsonl:2"):
