@@ -79,7 +79,8 @@ def focal_errors(modes: np.ndarray, truth: np.ndarray) -> dict:
 def add_stream_arguments(s: argparse.ArgumentParser) -> None:
     """The `stream` flags both twins take (besides --config / --set / --ckpt)."""
     s.add_argument("--scenario", required=True,
-                   help="raw AV2 scenario folder (scenario_<id>.parquet + log_map_archive_<id>.json)")
+                   help="raw AV2 scenario folder (scenario_<id>.parquet and "
+                        "log_map_archive_<id>.json)")
     s.add_argument("--out", required=True, help="output folder")
     s.add_argument("--format", choices=("gif", "mp4", "none"), default="gif",
                    help="animation format (mp4 needs ffmpeg; none: predictions only)")
@@ -176,10 +177,10 @@ def run_stream(args, cfg, make_forecaster, prog: str, weights: str, echo=print) 
             f.write(json.dumps(r) + "\n")
     paths = {"predictions": str(out / "predictions.jsonl")}
     if args.format != "none":
+        trained = "trained" if getattr(args, "ckpt", None) else "untrained"
         paths.update(animate_stream(out, args.format, obs, step, meta, scene.lanes, records,
                                     d, extent=args.extent, anim_step=args.anim_step,
-                                    title=f"{prog}, {'trained' if getattr(args, 'ckpt', None) else 'untrained'}"
-                                    " weights"))
+                                    title=f"{prog}, {trained} weights"))
     model_ms = [r["latency_ms"]["model"] for r in records]
     summary = {"scenario_id": meta["scenario_id"], "weights": weights,
                "predictions": len(records), "files": paths,

@@ -14,7 +14,8 @@ SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples
 TRAIN = "0a0a2bb7-c4f4-44cd-958a-9ee15cb34aca"   # 110 steps: 9 predictions, 3 with full truth
 TEST = "0a0af725-fbc3-41de-b969-3be718f694e2"    # 50 steps: 3 predictions, no future
 
-pytestmark = pytest.mark.skipif(not SAMPLES.is_dir(), reason=f"{SAMPLES} is absent (../shared/data)")
+pytestmark = pytest.mark.skipif(not SAMPLES.is_dir(),
+                                reason=f"{SAMPLES} is absent (../shared/data)")
 
 
 def _records(out: Path) -> list[dict]:
