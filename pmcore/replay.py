@@ -107,8 +107,10 @@ def run_stream(args, cfg, make_forecaster, prog: str, weights: str, echo=print) 
 
     Returns the summary written to <out>/summary.json.
     """
-    from pmcore.stream_viz import animate_stream
+    from pmcore.stream_viz import animate_stream, check_format
 
+    if args.format != "none":
+        check_format(args.format)   # before any model call
     d = cfg.data
     obs, step, meta = read_observations(args.scenario, d.step_seconds)
     out = Path(args.out)

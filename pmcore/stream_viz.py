@@ -23,7 +23,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 
 from pmcore.ingest import COMBINED_TYPE  # noqa: E402
 
-__all__ = ["animate_stream", "draw_step"]
+__all__ = ["animate_stream", "draw_step", "check_format"]
 
 _TYPE_COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:gray")  # combined types 0..3
 _TYPE_NAMES = ("vehicle / bus", "pedestrian", "cyclist / motorcyclist", "other")
@@ -128,6 +128,14 @@ def draw_step(ax, i: int, ctx: dict) -> None:
     _legend(ax, any("memoryless" in r for r in ctx["records"]))
 
 
+def check_format(fmt: str) -> None:
+    """Raises ValueError when the animation format cannot be written here (mp4 without ffmpeg)."""
+    from matplotlib.animation import FFMpegWriter
+
+    if fmt == "mp4" and not FFMpegWriter.isAvailable():
+        raise ValueError("--format mp4 needs ffmpeg on PATH; use --format gif")
+
+
 def animate_stream(out: Path, fmt: str, obs, step, meta: dict, lanes: np.ndarray,
                    records: list[dict], cfg, extent: float = 60.0, anim_step: int = 1,
                    title: str = "") -> dict:
@@ -154,15 +162,11 @@ def animate_stream(out: Path, fmt: str, obs, step, meta: dict, lanes: np.ndarray
     try:
         fig.subplots_adjust(left=0.1, right=0.97, bottom=0.07, top=0.9)
         steps = list(range(0, meta["steps"], anim_step))
-        anim = FuncAnimation(fig, lambda i: draw_step(ax, i, ctx), frames=steps, blit=False)
         fps = max(1.0, 1.0 / (cfg.step_seconds * anim_step))
+        check_format(fmt)
+        writer = FFMpegWriter(fps=fps) if fmt == "mp4" else PillowWriter(fps=fps)
         path = Path(out) / f"stream.{fmt}"
-        if fmt == "mp4":
-            if not FFMpegWriter.isAvailable():
-                raise ValueError("--format mp4 needs ffmpeg on PATH; use --format gif")
-            writer = FFMpegWriter(fps=fps)
-        else:
-            writer = PillowWriter(fps=fps)
+        anim = FuncAnimation(fig, lambda i: draw_step(ax, i, ctx), frames=steps, blit=False)
         anim.save(path, writer=writer)
         paths["animation"] = str(path)
         draw_step(ax, records[-1]["step"], ctx)

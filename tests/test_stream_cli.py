@@ -74,6 +74,13 @@ def test_stream_errors(tmp_path, capsys):
                  "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("pmtorch stream: error:") and "nope" in err[0]
+    from matplotlib.animation import FFMpegWriter
+
+    if not FFMpegWriter.isAvailable():   # refused before any prediction, in one line
+        assert main(["stream", "--config", "tiny", "--scenario", str(SAMPLES / TEST),
+                     "--out", str(tmp_path / "m"), "--format", "mp4"]) == 2
+        cap = capsys.readouterr()
+        assert "needs ffmpeg" in cap.err and " ms, model " not in cap.out
 
 
 def test_pmjax_stream(tmp_path, capsys):
