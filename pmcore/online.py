@@ -140,8 +140,15 @@ def _map_lanes(local_map, cfg: DataConfig) -> np.ndarray:
             lanes = _lanes("online", path, cfg, IngestReport())["lane_positions"]
         except ScenarioError as e:
             raise OnlineInputError(e.reason) from None
+    elif hasattr(local_map, "get_scenario_lane_segments"):
+        try:
+            lanes = map_lanes("online", local_map, cfg, IngestReport())["lane_positions"]
+        except ScenarioError as e:
+            raise OnlineInputError(e.reason) from None
     else:
-        lanes = map_lanes("online", local_map, cfg, IngestReport())["lane_positions"]
+        raise OnlineInputError(f"local_map must be a log_map_archive JSON path, an "
+                               f"ArgoverseStaticMap or (L, P, 2) centrelines, got "
+                               f"{type(local_map).__name__}")
     lanes = np.asarray(lanes, np.float32)
     if lanes.ndim != 3 or lanes.shape[1:] != (cfg.lane_points, 2):
         raise OnlineInputError(f"map lanes have shape {lanes.shape}, expected (L, "

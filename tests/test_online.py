@@ -230,3 +230,16 @@ def test_memory_break(cfg):
     assert memory_break(("f", 1.9), fr) is None
     assert "focal track" in memory_break(("b", 1.9), fr)
     assert "not after" in memory_break(("f", 2.9), fr)
+
+
+def test_map_errors(cfg, tmp_path):
+    with pytest.raises(OnlineInputError, match="does not exist"):
+        OnlineScene(cfg, tmp_path / "log_map_archive_x.json")
+    with pytest.raises(OnlineInputError, match="expected one log_map_archive"):
+        OnlineScene(cfg, tmp_path)
+    with pytest.raises(OnlineInputError, match="must be a log_map_archive"):
+        OnlineScene(cfg, None)
+    with pytest.raises(OnlineInputError, match="expected \\(L, 20, 2\\)"):
+        OnlineScene(cfg, np.zeros((3, 7, 2)))
+    with pytest.raises(OnlineInputError, match="NaN"):
+        OnlineScene(cfg, np.full((1, 20, 2), np.nan))
