@@ -349,14 +349,22 @@ def test_train_step_on_our_batches(converted, name, twin):
         assert err <= BN_TOL, f"{twin} {k}: relative error {err:.3g}"
 
 
-@pytest.mark.parametrize("name", list(PRESET))
-def test_train_step_in_float64_meets_every_gradient(converted, name):
+@pytest.mark.parametrize("name,twin", [("RealMotion", "torch"), ("RealMotion_I", "torch"),
+                                       pytest.param("RealMotion", "jax", marks=pytest.mark.heavy)])
+def test_train_step_in_float64_meets_every_gradient(converted, name, twin):
     """The max-pool rule's other half: in float64 the twin's gradients, the lane encoder's
     included, are within F64 of upstream's float32 ones (upstream's own float32 rounding)."""
+    from parity.check import float64_batch, float64_pair, precision_scope
+
     batch = our_batch(name, VAL_IDS)
     tm = torch_model(converted, name, torch.float64)
     want_loss, _, want_g, _ = upstream_train_reference(name, tm)
-    loss, _, grads, _ = train_torch(tm, batch)
+    if twin == "torch":
+        loss, _, grads, _ = train_torch(tm, float64_batch(batch))
+    else:
+        with precision_scope("float64"):
+            _, j64 = float64_pair(tm, jax_model(converted, name), copy_models=True)
+            loss, _, grads, _ = train_jax(j64, float64_batch(batch), tm)
     assert loss == pytest.approx(want_loss, rel=LOSS_TOL)
     worst = max(_grad_errors(grads, want_g).items(), key=lambda kv: kv[1])
     assert worst[1] <= F64, f"float64 grad {worst[0]}: {worst[1]:.3g} of its norm"
