@@ -348,6 +348,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     fast)."""
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
                                 epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS",
+                                                        "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
                                                         "TORCH_DEVICE_BACKEND_AUTOLOAD",
                                                         "PM_DEBUG"),
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -370,9 +371,9 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
             s.add_argument("--no-progress", action="store_true", help="no progress bars")
             s.add_argument("--threads", type=int, default=0,
                            help="torch intra-op CPU threads (0: OMP_NUM_THREADS if set, "
-                                "else the cores of this process's CPU set less one for the "
-                                "batch loader, 1 on 2 cores or fewer; pmtorch.device."
-                                "cpu_threads)")
+                                "else every core of this process's CPU set, with OpenMP "
+                                "threads that sleep while they wait, OMP_WAIT_POLICY=PASSIVE; "
+                                "pmtorch.device.cpu_threads)")
 
     t = sub.add_parser("train", help="train (torchrun for data parallelism)")
     common(t)
@@ -412,6 +413,17 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
         add_stream_arguments(st)
     return p
 
+def _passive_openmp() -> None:
+    """OMP_WAIT_POLICY=PASSIVE unless it is set, while torch (and with it OpenMP, which reads
+    the variable once) is not imported yet: waiting OpenMP threads sleep instead of spinning,
+    so a team of every core no longer loses its parallel regions to the batch loader's thread
+    or other processes (pmtorch.device.cpu_threads)."""
+    import os
+
+    if "torch" not in sys.modules:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def main(argv=None) -> int:
     """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
     return cli_main("pmtorch", _main, argv)
@@ -423,6 +435,7 @@ def _main(argv) -> int:
 
     tune_malloc()  # freed tensors stay in the heap (pmcore/malloc.py); PM_MALLOC_TUNE=0: off
     if args.command in ("train", "eval", "predict"):
+        _passive_openmp()
         from pmtorch.device import set_cpu_threads
 
         args.threads_note = set_cpu_threads(args.threads)  # 0: pmtorch.device.cpu_threads

@@ -29,13 +29,15 @@ _npu_cache: tuple[bool, str] | None = None
 def cpu_threads(requested: int = 0) -> tuple[int, str]:
     """(torch intra-op threads, why) for the CLI's train / eval / predict.
 
-    `requested` > 0 is taken as is, and so is OMP_NUM_THREADS when set. Otherwise: the cores
-    of this process's CPU set less one, and 1 on a CPU set of 2 cores or fewer. The batch
-    loader prefetches in a thread of its own, and torch's OpenMP threads spin while they wait
-    for each other at every parallel region: a team of as many threads as cores then loses
-    each region to whichever thread is descheduled for the loader or another process. On a
-    shared 2-core machine that made the demo's train step about 8x slower with 2 threads than
-    with 1 (docs/PERFORMANCE.md, "pmtorch CPU threads").
+    `requested` > 0 is taken as is, and so is OMP_NUM_THREADS when set. Otherwise every core
+    of this process's CPU set when OpenMP waits passively (OMP_WAIT_POLICY=PASSIVE, which the
+    CLI sets for these commands before torch is imported), else one core fewer, and 1 on a CPU
+    set of 2 cores or fewer. With OpenMP's default active wait, threads spin at the end of
+    every parallel region until the whole team arrives; when the batch loader's thread or
+    another process takes a core, the team waits for its descheduled member and the spinning
+    ones keep the core busy: on a shared 2-core machine that made the demo's train step 5-20x
+    slower with 2 threads than with 1, while 2 passive threads were faster than 1
+    (docs/PERFORMANCE.md, "pmtorch CPU threads").
     """
     if requested > 0:
         return requested, "--threads"
@@ -45,10 +47,12 @@ def cpu_threads(requested: int = 0) -> tuple[int, str]:
         cores = len(os.sched_getaffinity(0))
     except (AttributeError, OSError):
         cores = os.cpu_count() or 1
+    if os.environ.get("OMP_WAIT_POLICY", "").upper() == "PASSIVE":
+        return cores, f"{cores} core{'s' if cores != 1 else ''}, OMP_WAIT_POLICY=PASSIVE"
     if cores <= 2:
-        return 1, (f"{cores} core{'s' if cores != 1 else ''}: more threads would spin-wait "
-                   "against the batch loader and other work")
-    return cores - 1, f"{cores} cores, one left to the batch loader"
+        return 1, (f"{cores} core{'s' if cores != 1 else ''} and OpenMP's active wait: more "
+                   "threads would spin against the batch loader and other work")
+    return cores - 1, f"{cores} cores and OpenMP's active wait: one left to the batch loader"
 
 
 def set_cpu_threads(requested: int = 0) -> str:
