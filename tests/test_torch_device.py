@@ -70,3 +70,38 @@ def test_import_with_broken_torch_npu(tmp_path):
                        timeout=120)
     assert r.returncode == 0, r.stderr
     assert "ERR --device npu" in r.stdout and "libascendcl" in r.stdout
+
+
+@pytest.mark.parametrize("cores,policy,want", [(2, "PASSIVE", 2), (2, "", 1), (1, "", 1),
+                                               (8, "", 7), (8, "passive", 8)])
+def test_cpu_threads_default(cores, policy, want, monkeypatch):
+    """--threads 0: every core with passive OpenMP waits; with active waits one core fewer, and
+    1 on 2 cores (the spinning team loses its regions to the loader and other processes)."""
+    from pmtorch.device import cpu_threads
+
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_WAIT_POLICY", policy)
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: set(range(cores)))
+    assert cpu_threads(0)[0] == want
+    assert cpu_threads(3) == (3, "--threads")
+    monkeypatch.setenv("OMP_NUM_THREADS", "5")
+    assert cpu_threads(0) == (torch.get_num_threads(), "OMP_NUM_THREADS")
+
+
+def test_cli_sets_passive_waits_before_torch_loads():
+    """pmtorch train in a fresh process sets OMP_WAIT_POLICY=PASSIVE (before torch, and with it
+    OpenMP, is imported) and takes every core of the CPU set by default."""
+    code = textwrap.dedent("""
+        import os, sys
+        from pmtorch import cli
+        cli.COMMANDS["train"] = lambda args: print(os.environ.get("OMP_WAIT_POLICY"),
+                                                   args.threads_note) or 0
+        sys.exit(cli.main(["train", "--config", "tiny", "--synthetic", "1", "--out", "x"]))
+    """)
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    cores = len(os.sched_getaffinity(0))
+    assert r.stdout.split()[0] == "PASSIVE"
+    assert r.stdout.split(None, 1)[1].startswith(f"{cores} CPU thread"), r.stdout
