@@ -10,6 +10,8 @@
     pmjax bench   (pmcore.bench_args.add_bench_arguments flags; pmjax.bench.run_bench)
     pmjax stream  --config FILE [--set k=v]... [--ckpt DIR] --scenario DIR --out DIR
                   (pmcore.replay.add_stream_arguments flags)
+    pmjax export  --config FILE [--set k=v]... [--ckpt DIR] --out DIR [--shape NxM]...
+                  (pmjax.export: serialized jax.export steps, first and with memory)
 
 The same flags, folders and files as `pmtorch` (pmcore.rundata): --data is a preprocessed
 folder (index.json) or a raw AV2 folder <raw>/<split>/<id>/... (preprocessed once into
@@ -92,6 +94,17 @@ def _parser(argv=None) -> argparse.ArgumentParser:
     if argv is None or "stream" in argv:
         from pmcore.replay import add_stream_arguments
         add_stream_arguments(st)
+    ex = sub.add_parser("export", help="the stream step as serialized jax.export artefacts "
+                        "(StableHLO): first.jaxexport, step.jaxexport, manifest.json")
+    ex.add_argument("--config", required=True, help="preset name or TOML file")
+    ex.add_argument("--set", action="append", default=[], metavar="K=V",
+                    help="override section.key=value (repeatable)")
+    ex.add_argument("--ckpt", help="checkpoint folder (default: the preset's seeded initial "
+                    "weights, untrained)")
+    ex.add_argument("--out", required=True, help="output folder")
+    ex.add_argument("--shape", action="append", default=[], type=_shape, metavar="NxM",
+                    help="agent and lane counts of one exported pair (repeatable: one "
+                         "subfolder n<N>_m<M> each; default one pair at the minimum buckets)")
     for s in sub.choices.values():
         if s.prog.split()[-1] != "info":
             s.add_argument("--compile-cache", metavar="DIR", default=None,
@@ -99,6 +112,17 @@ def _parser(argv=None) -> argparse.ArgumentParser:
                                 "$PMJAX_COMPILE_CACHE; off without either): a re-run "
                                 "loads the compiled train step instead of compiling it")
     return p
+
+
+def _shape(text: str) -> tuple[int, int]:
+    try:
+        n, m = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NxM (agents x lanes), got {text!r}") \
+            from None
+    if n < 2 or m < 1:
+        raise argparse.ArgumentTypeError(f"N must be >= 2 and M >= 1, got {text!r}")
+    return n, m
 
 
 def _data_root(args, cfg, prog: str, need) -> Path:
@@ -318,6 +342,29 @@ def _cmd_stream(args, cfg) -> int:
     return 0
 
 
+def _cmd_export(args, cfg) -> int:
+    from pmjax.export import export_steps
+    from pmjax.model import build_model
+
+    if args.ckpt:
+        trainer = _trainer(cfg, 1)
+        _restore(trainer, args)
+        model, weights = trainer.model, f"weights of checkpoint {args.ckpt}"
+    else:
+        model = build_model(cfg, seed=cfg.train.seed)
+        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
+                   f"{cfg.train.seed}), untrained")
+    print(f"pmjax export: {weights}")
+    shapes = args.shape or [(max(8, cfg.data.agent_bucket), max(16, cfg.data.lane_bucket))]
+    out = Path(args.out)
+    for n, m in shapes:
+        folder = out / f"n{n}_m{m}" if args.shape else out
+        export_steps(model, cfg, folder, n, m, weights=weights)
+        print(f"pmjax export: wrote {folder} (N {n}, M {m}: first.jaxexport, step.jaxexport, "
+              "manifest.json)")
+    return 0
+
+
 def main(argv=None) -> int:
     """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
     return cli_main("pmjax", _main, argv)
@@ -338,10 +385,10 @@ def _main(argv) -> int:
         return bench_cli(args, run_bench)
     cfg = load_config(args.config, args.set)
     run = {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict,
-           "info": _cmd_info, "stream": _cmd_stream}[args.cmd]
+           "info": _cmd_info, "stream": _cmd_stream, "export": _cmd_export}[args.cmd]
     if args.cmd == "info":
         return run(args, cfg)
-    if args.cmd in ("eval", "predict") or (args.cmd == "stream" and args.ckpt):
+    if args.cmd in ("eval", "predict") or (args.cmd in ("stream", "export") and args.ckpt):
         _ckpt_dir(args)  # no checkpoint: refused before anything is written into --out
     from pmjax.train import init_distributed
     init_distributed()  # before any JAX computation

@@ -12,6 +12,8 @@
                     [--data DIR | --synthetic N] [--json [FILE]]    (pmtorch.bench.run_bench)
     pmtorch stream  --config NAME [--set k=v ...] [--ckpt CKPT] --scenario DIR --out DIR
                     [--device ...] [--json [FILE]] (pmcore.replay.add_stream_arguments flags)
+    pmtorch export  --config NAME [--set k=v ...] [--ckpt CKPT] --out model.onnx
+                    [--static N,M] [--json [FILE]]   (pmtorch.export: the ONNX stream step)
 
 The same flags, folders and files as `pmjax` (pmcore.rundata): --data is a preprocessed folder
 (index.json) or a raw AV2 folder <raw>/<split>/<id>/... (preprocessed once into
@@ -332,6 +334,40 @@ def _stream(args) -> int:
     return 0
 
 
+def _export(args) -> int:
+    from pmtorch.export import export_onnx, onnx_paths
+    from pmtorch.model import build_model
+
+    cfg = _config(args)
+    model = build_model(cfg, seed=cfg.train.seed)
+    if args.ckpt:
+        from pmtorch.checkpoint import restore_checkpoint
+
+        restore_checkpoint(args.ckpt, model, restore_rng=False)
+        weights = f"weights of checkpoint {args.ckpt}"
+    else:
+        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
+                   f"{cfg.train.seed}), untrained")
+    print(f"pmtorch export: {weights}")
+    manifest = export_onnx(model, args.out, static=args.static, weights=weights)
+    paths = onnx_paths(args.out)
+    print(f"pmtorch export: wrote {paths['first']} (first frame), {paths['step']} (with "
+          f"memory), {paths['manifest']}; shapes: {manifest['shapes']}")
+    _emit(args, {"command": "export", **{k: str(v) for k, v in paths.items()},
+                 "weights": weights, "shapes": manifest["shapes"]})
+    return 0
+
+
+def _static_shape(text: str) -> tuple[int, int]:
+    try:
+        n, m = (int(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected N,M (agents,lanes), got {text!r}") from None
+    if n < 2 or m < 2:
+        raise argparse.ArgumentTypeError(f"N and M must be >= 2, got {text!r}")
+    return n, m
+
+
 def _bench(args) -> int:
     from pmcore.bench import bench_cli
     from pmtorch.bench import run_bench
@@ -340,7 +376,7 @@ def _bench(args) -> int:
 
 
 COMMANDS = {"train": _train, "eval": _eval, "predict": _predict, "info": _info,
-            "bench": _bench, "stream": _stream}
+            "bench": _bench, "stream": _stream, "export": _export}
 
 def build_parser(argv=None) -> argparse.ArgumentParser:
     """The parser; with `argv`, the `stream` flags are added only when argv names `stream`
@@ -411,6 +447,18 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     if argv is None or "stream" in argv:
         from pmcore.replay import add_stream_arguments
         add_stream_arguments(st)
+
+    ex = sub.add_parser("export", help="the ONNX stream step: <out> (with memory), "
+                        "<stem>.first.onnx, <stem>.json (pmtorch.export, docs/DEPLOY.md)")
+    ex.add_argument("--config", required=True, help="preset name or TOML path")
+    ex.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE")
+    ex.add_argument("--ckpt", default=None, help="pmtorch checkpoint (default: the preset's "
+                    "seeded initial weights, untrained)")
+    ex.add_argument("--out", required=True, help="ONNX file to write, e.g. model.onnx")
+    ex.add_argument("--static", type=_static_shape, default=None, metavar="N,M",
+                    help="fixed agent and lane counts (default: dynamic axes N and M)")
+    ex.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                    help="write the file list as JSON to FILE (stdout without FILE)")
     return p
 
 def _passive_openmp() -> None:
