@@ -78,9 +78,14 @@ def _assert_pass(rows, cfg, train: bool):
 @pytest.mark.parametrize("direction", DIRECTIONS)
 @pytest.mark.parametrize("preset", PRESETS)
 def test_every_preset_passes(preset, direction):
+    """The presets run with the padded frozen block (`llm.pack_tokens=false`), so that the
+    full-width presets share tiny's compiled tree: each twin's packed block equals its padded
+    one (tests/test_pack_tokens.py) and the packed per-layer taps are compared below, so the
+    packed twins agree whenever the padded ones do."""
     width = "full" if preset == "tiny" else "ci"
     train = train_in_ci(preset)
-    s, rows = sweep.check_one(preset, direction, width, train=train)
+    sets = ["llm.pack_tokens=false"] if load_config(preset).llm.enabled else []
+    s, rows = sweep.check_one(preset, direction, width, train=train, overrides=sets)
     cfg = sweep.ci_width(load_config(preset))
     _assert_pass(rows, cfg, train)
     assert s.ok and s.failed == 0
@@ -88,10 +93,9 @@ def test_every_preset_passes(preset, direction):
 
 def test_packed_tokens_compare_every_layer_tap():
     """llm.pack_tokens in both twins: the packed forward's per-layer taps are compared too (pmjax
-    records them on the grid, zero at padding, as pmtorch does; before, they were missing on the
-    pmjax side and the check failed). Forward only, three layers at the CI width; the packed
-    training part passed by hand (`parity check --config tiny --set llm.pack_tokens=true
-    --direction both`, tenth session)."""
+    records them on the grid, zero at padding, as pmtorch does). Forward only, three layers at
+    the CI width; the packed training part: `parity check --config tiny --set
+    llm.pack_tokens=true --direction both` (docs/parity/)."""
     s, rows = sweep.check_one("pangumotion_layers_23_25", "torch2jax", "ci",
                               overrides=["llm.pack_tokens=true"], train=False)
     assert s.ok, check.format_table(rows)
