@@ -44,7 +44,7 @@ from pathlib import Path
 from pmcore import bench as pb
 from pmcore.cpu import cpu_info, describe
 
-__all__ = ["TWINS", "BenchError", "add_bench_parser", "child_argv", "run_twin", "counterpart",
+__all__ = ["TWINS", "BenchError", "child_argv", "run_twin", "counterpart",
            "twin_ratios", "cpu_notes", "torch_matmul_probe", "matmul_denominators",
            "run_parity_bench", "format_report", "main_bench"]
 
@@ -57,18 +57,6 @@ _PAPER_PREFIXES = ("pangumotion", "llamamotion")
 
 class BenchError(RuntimeError):
     """A twin's bench failed (the message names the command and ends with its stderr)."""
-
-
-def add_bench_parser(sub) -> None:
-    """The `bench` subparser of `parity` (the twins' flags plus --twins, --llm, --baseline)."""
-    p = sub.add_parser("bench", help="run pmjax bench and pmtorch bench, print them side by side")
-    pb.add_bench_arguments(p)
-    p.add_argument("--twins", default="jax,torch", help="comma separated: jax, torch (in order)")
-    p.add_argument("--llm", choices=("config", "both"), default="config",
-                   help="both: also run the RealMotion counterpart (latency ratio)")
-    p.add_argument("--baseline", default=None,
-                   help="the counterpart config for --llm both (default: see counterpart)")
-    p.add_argument("--timeout", type=float, default=None, help="seconds per child process")
 
 
 def _twins(text: str) -> list[str]:

@@ -59,8 +59,7 @@ __all__ = ["Row", "DEFAULT_TOLS", "FLOAT64_TOLS", "PRECISIONS", "DEFAULT_PRECISI
            "float64_pair", "float64_batch", "parity_config", "build_pair", "forward_rows",
            "train_rows", "run_check", "format_table", "first_failure", "main_check", "load_batch"]
 
-PRECISIONS = ("float64", "float32")
-DEFAULT_PRECISION = "float64"
+from parity.precision import DEFAULT_PRECISION, PRECISIONS  # noqa: E402 (re-exported)
 # Parameters whose gradient passes through a max over points (the lane encoder's two
 # max-pools over each lane's P points): in float32 a near-tie (value gap below ~1e-6) can
 # pick a different point in each twin, so these gradients are judged against a float64 run

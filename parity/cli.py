@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--width", choices=("full", "ci"), default="full",
                    help="full: each preset as written; ci: tiny's widths, the preset's tree "
                    "kept (parity.sweep)")
-    from parity.check import DEFAULT_PRECISION, PRECISIONS   # numpy-only import
+    from parity.precision import DEFAULT_PRECISION, PRECISIONS
 
     c.add_argument("--precision", choices=PRECISIONS, default=DEFAULT_PRECISION,
                    help="float64 (default): both twins and the batch in float64, every row "
@@ -105,10 +105,22 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--xla-defaults", action="store_true",
                    help="keep XLA's default compile options (otherwise, with XLA_FLAGS unset, "
                    "parity.check.FAST_COMPILE_FLAGS: about half the compile time)")
-    from parity.bench import add_bench_parser
-
-    add_bench_parser(sub)
+    _add_bench_parser(sub)
     return ap
+
+
+def _add_bench_parser(sub) -> None:
+    """`parity bench`: the twins' bench flags plus --twins, --llm, --baseline, --timeout."""
+    from pmcore.bench_args import add_bench_arguments
+
+    p = sub.add_parser("bench", help="run pmjax bench and pmtorch bench, print them side by side")
+    add_bench_arguments(p)
+    p.add_argument("--twins", default="jax,torch", help="comma separated: jax, torch (in order)")
+    p.add_argument("--llm", choices=("config", "both"), default="config",
+                   help="both: also run the RealMotion counterpart (latency ratio)")
+    p.add_argument("--baseline", default=None,
+                   help="the counterpart config for --llm both (default: see counterpart)")
+    p.add_argument("--timeout", type=float, default=None, help="seconds per child process")
 
 
 def _convert(args) -> int:

@@ -42,13 +42,16 @@ def test_one_command_line_parses_the_same_in_both_twins():
             assert (getattr(args, "ckpt", None) or getattr(args, "checkpoint", None)) == "ck"
 
 
-@pytest.mark.parametrize("twin", ["pmjax", "pmtorch"])
-def test_help_imports_no_framework(twin):
-    """`--help` builds the parser without torch, jax or av2 (seconds of imports)."""
+@pytest.mark.parametrize("twin,sub,heavy", [
+    ("pmjax", "train", ("torch", "jax", "av2")), ("pmtorch", "train", ("torch", "jax", "av2")),
+    ("parity", "check", ("torch", "jax", "av2", "numpy"))])
+def test_help_imports_no_framework(twin, sub, heavy):
+    """`--help` builds the parser without torch, jax or av2 (seconds of imports; parity's
+    without NumPy too)."""
     code = (f"import sys\nfrom {twin}.cli import main\n"
-            "for argv in (['--help'], ['train', '--help']):\n"
+            f"for argv in (['--help'], ['{sub}', '--help']):\n"
             "    try:\n        main(argv)\n    except SystemExit:\n        pass\n"
-            "print(sorted(m for m in ('torch', 'jax', 'av2') if m in sys.modules))")
+            f"print(sorted(m for m in {heavy!r} if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
                        timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
