@@ -140,6 +140,12 @@ def export_onnx(model: PanguMotion, out: str | Path, static: tuple[int, int] | N
     frame = example_frame(cfg, n, m)
     with torch.no_grad():
         out0, mem0 = g(frame, None)
+    # the memory example as its own tensors, a step earlier: torch.export treats one tensor
+    # passed twice (new_memory["timestamp"] is frame["timestamp"]) as one input
+    mem0 = {k: v.clone() for k, v in mem0.items()}
+    mem0["timestamp"] -= 1.0
+    mem0["origin"] -= 0.5
+    mem0["theta"] -= 0.1
     mem_args = tuple(mem0[k] for k in MEMORY_KEYS)
     paths = onnx_paths(out)
     paths["step"].parent.mkdir(parents=True, exist_ok=True)

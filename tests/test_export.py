@@ -146,7 +146,9 @@ def test_pmjax_export_tiny(tmp_path, capsys):
 @pytest.mark.heavy
 @pytest.mark.parametrize("name,overrides", [
     ("realmotion", ()),
-    ("pangumotion", ()),                                # llm.pack_tokens on: exported padded
+    # full width, random frozen weights (no Pangu weights file here); the preset's
+    # llm.pack_tokens is on and the export runs the padded grid
+    ("pangumotion", ("llm.weights=random", "llm.allow_random=true")),
 ])
 def test_pmtorch_export_presets(tmp_path, name, overrides):
     _check_onnx(name, tmp_path, overrides)
@@ -155,7 +157,7 @@ def test_pmtorch_export_presets(tmp_path, name, overrides):
 @pytest.mark.heavy
 @pytest.mark.parametrize("name,overrides", [
     ("realmotion", ()),
-    ("pangumotion", ()),
+    ("pangumotion", ("llm.weights=random", "llm.allow_random=true")),
 ])
 def test_pmjax_export_presets(tmp_path, name, overrides):
     _check_jax(name, tmp_path, overrides)
