@@ -16,7 +16,7 @@ ENV_VARS = {
     "TORCH_DEVICE_BACKEND_AUTOLOAD": ("", "set to 0 by `import pmtorch` when torch-npu is "
                                           "installed, so that `import torch` works without "
                                           "Huawei's CANN"),
-    "OMP_WAIT_POLICY": ("", "pmtorch train / eval / predict set it to PASSIVE when unset "
+    "OMP_WAIT_POLICY": ("", "pmtorch train / eval / predict / stream set it to PASSIVE when unset "
                             "(waiting OpenMP threads sleep instead of spinning; "
                             "pmtorch.device.cpu_threads)"),
     "OMP_NUM_THREADS": ("=N", "pmtorch's intra-op threads when --threads is 0 (default: every "

@@ -440,8 +440,8 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     st.add_argument("--ckpt", default=None, help="pmtorch checkpoint (default: the preset's "
                     "seeded initial weights, untrained)")
     st.add_argument("--device", default="auto", choices=["auto", "npu", "cuda", "cpu"])
-    st.add_argument("--threads", type=int, default=0, help="CPU threads for torch (0: torch's "
-                    "default)")
+    st.add_argument("--threads", type=int, default=0, help="torch intra-op CPU threads (0: as "
+                    "train: OMP_NUM_THREADS if set, else every core with OMP_WAIT_POLICY=PASSIVE)")
     st.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
                     help="write the summary as JSON to FILE (stdout without FILE)")
     if argv is None or "stream" in argv:
@@ -482,7 +482,7 @@ def _main(argv) -> int:
     from pmcore.malloc import tune_malloc
 
     tune_malloc()  # freed tensors stay in the heap (pmcore/malloc.py); PM_MALLOC_TUNE=0: off
-    if args.command in ("train", "eval", "predict"):
+    if args.command in ("train", "eval", "predict", "stream"):
         _passive_openmp()
         from pmtorch.device import set_cpu_threads
 

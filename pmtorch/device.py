@@ -27,7 +27,7 @@ _npu_cache: tuple[bool, str] | None = None
 
 
 def cpu_threads(requested: int = 0) -> tuple[int, str]:
-    """(torch intra-op threads, why) for the CLI's train / eval / predict.
+    """(torch intra-op threads, why) for the CLI's train / eval / predict / stream.
 
     `requested` > 0 is taken as is, and so is OMP_NUM_THREADS when set. Otherwise every core
     of this process's CPU set when OpenMP waits passively (OMP_WAIT_POLICY=PASSIVE, which the
