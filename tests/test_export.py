@@ -50,9 +50,16 @@ def _run_outside(tmp, kind: str, artefact: Path, frames: list[dict]) -> list[dic
         return [{k: z[f"{g}.{k}"] for k in OUTPUTS} for g in range(len(frames))]
 
 
-def _err(a: dict, b: dict) -> float:
-    return max(float(np.abs(np.asarray(a[k], np.float64) - np.asarray(b[k], np.float64)).max())
-               for k in OUTPUTS)
+def _err(a: dict, b: dict, frame: dict) -> float:
+    """Max abs difference over the outputs of real agents: `y_hat_others` rows of padding
+    slots are not defined (llm.pack_tokens leaves them zero, the exported padded grid computes
+    them) and pmcore.online.to_prediction never reads them."""
+    real = np.asarray(frame["x_key_valid"])[:, 1:]                          # (1, N - 1)
+    errs = []
+    for k in OUTPUTS:
+        d = np.abs(np.asarray(a[k], np.float64) - np.asarray(b[k], np.float64))
+        errs.append(float((d[real] if k == "y_hat_others" else d).max()))
+    return max(errs)
 
 
 def _check_onnx(cfg_name, tmp_path, overrides=(), cli=False, capsys=None):
@@ -91,11 +98,11 @@ def _check_onnx(cfg_name, tmp_path, overrides=(), cli=False, capsys=None):
     errs = []
     for g, fr in enumerate(frames):
         want = {k: v.numpy() for k, v in fc.step(fr).items()}
-        errs.append(_err(got[g], want))
+        errs.append(_err(got[g], want, fr))
         assert errs[-1] <= TOL, f"frame {g}: ONNX Runtime differs from pmtorch by {errs[-1]:.3g}"
     # the memory is carried: the third frame alone differs from the stream's
     alone = {k: v.numpy() for k, v in Forecaster(model).step(frames[2]).items()}
-    assert _err(alone, got[2]) > 1e-3
+    assert _err(alone, got[2], frames[2]) > 1e-3
     print(f"{cfg_name} {list(overrides)}: ONNX Runtime vs pmtorch, max abs error per frame "
           f"{[f'{e:.2e}' for e in errs]}")
     return errs
@@ -127,7 +134,7 @@ def _check_jax(cfg_name, tmp_path, overrides=(), cli=False, capsys=None):
     fc = Forecaster(model)
     errs = []
     for g, fr in enumerate(frames):
-        errs.append(_err(got[g], fc.step(fr)))
+        errs.append(_err(got[g], fc.step(fr), fr))
         assert errs[-1] <= TOL, f"frame {g}: the exported step differs by {errs[-1]:.3g}"
     print(f"{cfg_name} {list(overrides)}: jax.export vs the pmjax Forecaster, max abs error "
           f"per frame {[f'{e:.2e}' for e in errs]}")
