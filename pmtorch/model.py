@@ -124,6 +124,29 @@ class PanguMotion(nn.Module):
         y = self.lane_embed(x, mult=mult)                                       # (R + extra, D)
         return y[R:R + 1].repeat(n, 1).index_copy(0, rows, y[:R])
 
+    def _lane_bn_rows(self, lane_key_valid: torch.Tensor) -> tuple[torch.Tensor, int]:
+        """(counted (B*M,) bool, extra): the lane slots the BatchNorm statistics count
+        (pmcore.masks.lane_bn_mask) and the number of all-zero lanes to add to them.
+
+        Under synchronised BatchNorm in training (DDP, `BatchNorm.sync`) the rule is the whole
+        global batch's: the frame's maximum of lanes is all-reduced over the processes, and a
+        process whose batch is padded to fewer slots than that counts the missing slots of each
+        of its scenes as all-zero lanes (`extra`), the rows a single process would count."""
+        import torch.distributed as dist
+
+        rule = self.cfg.model.lane_bn_rows
+        norm = self.lane_embed.first_conv.norm
+        B, M = lane_key_valid.shape
+        synced = (rule == "upstream" and self.training and norm.sync and dist.is_available()
+                  and dist.is_initialized())
+        if not synced:
+            return lane_bn_mask(lane_key_valid, rule).reshape(B * M), 0
+        slot = torch.arange(1, M + 1, device=lane_key_valid.device).expand(B, M)
+        last = (slot * lane_key_valid).max().reshape(1).to(torch.int64)
+        dist.all_reduce(last, op=dist.ReduceOp.MAX, group=norm.sync_group or dist.group.WORLD)
+        g = int(last.item())
+        return (slot <= g).reshape(B * M), B * max(0, g - M)
+
     def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
                 taps: bool = False, need_memory: bool = True):
         """-> (outputs, new memory). need_memory=False (the last frame of a clip): the new
@@ -164,10 +187,13 @@ class PanguMotion(nn.Module):
         l_valid = f["lane_valid"].to(dt)[..., None]
         lane_in = torch.cat([f["lane_positions"] * l_valid - f["lane_centers"][:, :, None],
                              l_valid], dim=-1).reshape(B * M, P, -1)
-        counted = lane_bn_mask(f["lane_key_valid"], cfg.model.lane_bn_rows).reshape(B * M)
+        counted, extra = self._lane_bn_rows(f["lane_key_valid"])                   # (B*M,), int
+        if extra:   # zero lanes other processes' batches pad to: one row of that multiplicity
+            lane_in = torch.cat([lane_in, lane_in.new_zeros(1, P, lane_in.shape[-1])])
+            counted = torch.cat([counted.to(dt), counted.new_full((1,), extra, dtype=dt)])
         lane = self._lanes(lane_in, counted, bucketed) if pack else \
             self.lane_embed(lane_in, mult=counted.to(dt))
-        lane = lane.view(B, M, -1)
+        lane = lane[:B * M].view(B, M, -1)
         tap("lane_embed", lane)
 
         actor = actor + self.actor_type_embed[f["x_type"].long()]

@@ -6,6 +6,7 @@ mask. Weights: random bf16 tensors in the HF Pangu layout, read through parity.h
 Tolerance: DESIGN.md "Pangu layer vs a reference implementation", 1e-5 max abs.
 """
 
+import dataclasses
 import json
 
 import numpy as np
@@ -46,7 +47,9 @@ def setup(tmp_path_factory):
         "intermediate_size": 6144, "num_hidden_layers": 26, "num_attention_heads": 12,
         "num_key_value_heads": 6, "rms_norm_eps": 1e-5, "bias": True}))
     save_file(src, str(root / "model.safetensors"))
-    cfg = hf.PANGU.llm_config([25])
+    # the padded grid, whose padding rows the reference computes too (the packed block leaves
+    # them at zero; it equals the padded one on the real rows: tests/test_pack_tokens.py)
+    cfg = dataclasses.replace(hf.PANGU.llm_config([25]), pack_tokens=False)
     tensors = load_llm_weights(hf.convert_hf(root, [25], root / "w.safetensors"), cfg)
 
     ref_cfg = LlamaConfig(hidden_size=1536, intermediate_size=6144, num_attention_heads=12,
