@@ -146,7 +146,9 @@ def test_pmtorch_export_tiny(tmp_path, capsys):
     _check_onnx("tiny", tmp_path, cli=True, capsys=capsys)
 
 
+@pytest.mark.heavy   # a third compile of tiny's step in a fresh process (about 2 min on 2 CPUs)
 def test_pmjax_export_tiny(tmp_path, capsys):
+    """`pmjax export` without --ckpt: the reloaded jax.export artefacts == the Forecaster."""
     _check_jax("tiny", tmp_path, cli=True, capsys=capsys)
 
 
