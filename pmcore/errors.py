@@ -19,7 +19,7 @@ import sys
 
 __all__ = ["UserError", "DataError", "NonFiniteError", "RunDirError", "DEBUG_ENV",
            "cli_main", "describe", "positive_int", "add_debug_flag", "first_nonfinite",
-           "check_finite_arrays", "finite_number"]
+           "check_finite_arrays", "finite_number", "check_finite_step"]
 
 DEBUG_ENV = "PM_DEBUG"
 _MAX_CHARS = 1200
@@ -148,3 +148,17 @@ def finite_number(x) -> bool:
         return math.isfinite(float(x))
     except (TypeError, ValueError):
         return False
+
+
+def check_finite_step(step: int, values: dict, batch: dict) -> None:
+    """Raises NonFiniteError naming the step and the batch's scenario ids when a train step's
+    `loss` or `grad_norm` (host floats in `values`) is NaN or infinite."""
+    import math
+
+    bad = {k: values[k] for k in ("loss", "grad_norm") if k in values and not math.isfinite(values[k])}
+    if bad:
+        ids = [str(x) for x in batch.get("scenario_id", [])]
+        raise NonFiniteError(
+            f"train step {step}: non-finite {', '.join(f'{k} {v}' for k, v in bad.items())} on "
+            f"the batch of scenarios {ids}; training stops here and no checkpoint holds this "
+            "step (lower train.lr, or check these scenes and llm.weights)")

@@ -20,7 +20,6 @@ model, CheckpointMisfit, is an error at once).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import sys
 from pathlib import Path
@@ -32,6 +31,7 @@ from flax import nnx
 
 from pmcore.config import config_to_dict
 from pmcore.errors import UserError, first_nonfinite
+from pmcore.llm_weights import file_sha256
 from pmcore.rundir import write_atomic
 from pmjax.layers import Frozen
 from pmjax.train import replicate
@@ -62,14 +62,6 @@ def has_checkpoint(directory: str | Path) -> bool:
     creating anything."""
     d = Path(directory).expanduser()
     return bool(_steps_in(d / "last") or _steps_in(d / "best"))
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _shapes(tree) -> dict[str, list[int]]:
@@ -115,7 +107,7 @@ class Checkpointer:
         """The sha256 of every file of a saved step and the shape of every state array;
         manifests of deleted steps are removed."""
         root = Path(str(self._manager(best).directory)) / str(step)
-        sums = {p.relative_to(root).as_posix(): _sha256(p)
+        sums = {p.relative_to(root).as_posix(): file_sha256(p)
                 for p in sorted(root.rglob("*")) if p.is_file()}
         path = self._manifest(best, step)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -140,7 +132,7 @@ class Checkpointer:
             f = root / rel
             if not f.is_file():
                 raise CheckpointError(f"{root}: {rel} is missing")
-            if _sha256(f) != want:
+            if file_sha256(f) != want:
                 raise CheckpointError(f"{root}: {rel} is damaged (its sha256 differs from the "
                                       "one recorded at save)")
         return True

@@ -30,6 +30,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from pmcore.config import Config
 from pmcore.contract import model_arrays
 from pmcore.errors import NonFiniteError
+from pmcore.errors import check_finite_step as _check_finite_step
 from pmjax.loss import clip_loss
 from pmjax.optim import make_optimizer
 
@@ -212,16 +213,11 @@ COMPILE_NOTE = ("pmjax train: compiling the train step (once per run, or loaded 
 
 def check_finite_step(step: int, metrics: dict, batch: dict) -> None:
     """Raises NonFiniteError naming the step and the batch's scenario ids when the loss or the
-    gradient norm of a train step is NaN or infinite."""
-    vals = {k: float(v) for k, v in jax.device_get(
+    gradient norm of a train step is NaN or infinite (pmcore.errors.check_finite_step on the
+    host values)."""
+    values = {k: float(v) for k, v in jax.device_get(
         {k: metrics[k] for k in ("loss", "grad_norm") if k in metrics}).items()}
-    bad = {k: v for k, v in vals.items() if not np.isfinite(v)}
-    if bad:
-        ids = [str(x) for x in batch.get("scenario_id", [])]
-        raise NonFiniteError(
-            f"train step {step}: non-finite {', '.join(f'{k} {v}' for k, v in bad.items())} on "
-            f"the batch of scenarios {ids}; training stops here and no checkpoint holds this "
-            "step (lower train.lr, or check these scenes and llm.weights)")
+    _check_finite_step(step, values, batch)
 
 
 def check_finite_eval(step: int, metrics: dict) -> None:

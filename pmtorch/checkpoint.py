@@ -16,7 +16,6 @@ for each one skipped.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -29,6 +28,7 @@ from safetensors.torch import load_file, save_file
 
 from pmcore.config import config_to_dict
 from pmcore.errors import UserError, first_nonfinite
+from pmcore.llm_weights import file_sha256
 
 __all__ = ["CheckpointError", "CheckpointMisfit", "FORMAT", "save_checkpoint", "restore_checkpoint", "BestK",
            "model_state", "copy_checkpoint", "save_last", "resume_candidates",
@@ -53,14 +53,6 @@ def _paths(path) -> tuple[Path, Path]:
         if s.endswith(suf):
             s = s[: -len(suf)]
     return Path(s + ".json"), Path(s + ".safetensors")
-
-
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _fsync(path: Path) -> None:
@@ -101,7 +93,7 @@ def save_checkpoint(path: str | Path, model, optimizer=None, meta: dict | None =
     stmp = spath.with_name(spath.name + ".partial")
     save_file(tensors, str(stmp))
     _fsync(stmp)
-    side["safetensors_sha256"] = _sha256(stmp)
+    side["safetensors_sha256"] = file_sha256(stmp)
     stmp.replace(spath)
     jtmp = jpath.with_name(jpath.name + ".partial")
     with open(jtmp, "w") as f:
@@ -197,7 +189,7 @@ def restore_checkpoint(path: str | Path, model, optimizer=None, restore_rng: boo
             f"{jpath}: trained with LLM weights {side.get('llm_sha256')!r}, the model has "
             f"{m.llm_sha256!r} (pass the same --set llm.weights=FILE)")
     want_sha = side.get("safetensors_sha256")
-    if want_sha is not None and _sha256(spath) != want_sha:
+    if want_sha is not None and file_sha256(spath) != want_sha:
         raise CheckpointError(f"{spath}: damaged (its sha256 is not the one {jpath.name} "
                               "recorded at save)")
     try:

@@ -21,7 +21,7 @@ import torch.distributed as dist
 from torch import nn
 
 from pmcore.contract import model_arrays
-from pmcore.errors import NonFiniteError
+from pmcore.errors import NonFiniteError, check_finite_step
 from pmcore.metrics import MetricAccumulator, forecast_metric_values
 from pmcore.rundata import LOG_NAME, val_summary
 from pmcore.rundir import truncate_log
@@ -228,16 +228,6 @@ def _resume_list(resume, out: Path | None) -> list[Path]:
     return [base] + [c for c in resume_candidates(base.parent) if c != base]
 
 
-def _check_step(step: int, row: dict, batch: dict) -> None:
-    bad = {k: row[k] for k in ("loss", "grad_norm") if k in row and not np.isfinite(row[k])}
-    if bad:
-        ids = [str(x) for x in batch.get("scenario_id", [])]
-        raise NonFiniteError(
-            f"train step {step}: non-finite {', '.join(f'{k} {v}' for k, v in bad.items())} on "
-            f"the batch of scenarios {ids}; training stops here and no checkpoint holds this "
-            "step (lower train.lr, or check these scenes and llm.weights)")
-
-
 def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = None,
         info: DistInfo | None = None, resume: str | Path | None = None, progress: bool = True,
         echo=print) -> dict:
@@ -305,7 +295,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
                 continue
             row = train_step(runner, opt, batch, cfg, info)
             step += 1
-            _check_step(step, row, batch)
+            check_finite_step(step, row, batch)
             if bar is not None:
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
             if step % max(tc.log_every, 1) == 0 or step == 1 or pos == len(train_loader):
