@@ -33,7 +33,7 @@ from pmcore.errors import DataError
 
 __all__ = ["LOG_NAME", "METRICS_NAME", "CONFIG_NAME", "CURVE_NAME", "RUN_MARKERS",
            "RUN_OUTPUTS", "synthetic_counts", "prepare_data", "processed_dir", "split_dataset",
-           "METRIC_UNITS", "val_summary", "metrics_table"]
+           "METRIC_UNITS", "val_summary", "metrics_table", "weights_note"]
 
 LOG_NAME = "log.jsonl"
 METRICS_NAME = "metrics.json"
@@ -188,3 +188,12 @@ def metrics_table(title: str, metrics: dict) -> str:
         text = f"{v:10.4f}" if isinstance(v, (int, float)) else f"{v!s:>10}"
         lines.append(f"  {n:<{width}}  {text}  {_unit(n) or '-'}")
     return "\n".join(lines)
+
+
+def weights_note(cfg, ckpt) -> str:
+    """What `stream` and `export` say about the weights they run: the checkpoint's, or without
+    --ckpt the preset's seeded initial (untrained) weights."""
+    if ckpt:
+        return f"weights of checkpoint {ckpt}"
+    return (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed {cfg.train.seed}), "
+            "untrained")

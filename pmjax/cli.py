@@ -325,35 +325,36 @@ def _cmd_info(args, cfg) -> int:
     return 0
 
 
-def _cmd_stream(args, cfg) -> int:
-    from pmcore.replay import check_scenario, run_stream
-    from pmjax.model import Forecaster, build_model
+def _model_and_weights(args, cfg):
+    """(model, what its weights are) for `stream` and `export`: --ckpt's, or the preset's
+    seeded initial weights."""
+    from pmcore.rundata import weights_note
 
-    check_scenario(args.scenario)  # before the model is built
     if args.ckpt:
         trainer = _trainer(cfg, 1)
         _restore(trainer, args)
-        model, weights = trainer.model, f"weights of checkpoint {args.ckpt}"
+        model = trainer.model
     else:
+        from pmjax.model import build_model
+
         model = build_model(cfg, seed=cfg.train.seed)
-        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
-                   f"{cfg.train.seed}), untrained")
+    return model, weights_note(cfg, args.ckpt)
+
+
+def _cmd_stream(args, cfg) -> int:
+    from pmcore.replay import check_scenario, run_stream
+    from pmjax.model import Forecaster
+
+    check_scenario(args.scenario)  # before the model is built
+    model, weights = _model_and_weights(args, cfg)
     run_stream(args, cfg, lambda: Forecaster(model), "pmjax stream", weights)
     return 0
 
 
 def _cmd_export(args, cfg) -> int:
     from pmjax.export import export_steps
-    from pmjax.model import build_model
 
-    if args.ckpt:
-        trainer = _trainer(cfg, 1)
-        _restore(trainer, args)
-        model, weights = trainer.model, f"weights of checkpoint {args.ckpt}"
-    else:
-        model = build_model(cfg, seed=cfg.train.seed)
-        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
-                   f"{cfg.train.seed}), untrained")
+    model, weights = _model_and_weights(args, cfg)
     print(f"pmjax export: {weights}")
     shapes = args.shape or [(max(8, cfg.data.agent_bucket), max(16, cfg.data.lane_bucket))]
     out = Path(args.out)

@@ -309,23 +309,29 @@ def _info(args) -> int:
     _emit(args, counts)
     return 0
 
-def _stream(args) -> int:
-    from pmcore.replay import check_scenario, run_stream
-    from pmtorch.device import select_device
-    from pmtorch.model import Forecaster, build_model
+def _model_and_weights(args, cfg):
+    """(model, what its weights are) for `stream` and `export`: the preset's seeded initial
+    weights, or --ckpt's."""
+    from pmcore.rundata import weights_note
+    from pmtorch.model import build_model
 
-    check_scenario(args.scenario)  # before the model is built
-    cfg = _config(args)
-    device, msg = select_device(args.device)
     model = build_model(cfg, seed=cfg.train.seed)
     if args.ckpt:
         from pmtorch.checkpoint import restore_checkpoint
 
         restore_checkpoint(args.ckpt, model, restore_rng=False)
-        weights = f"weights of checkpoint {args.ckpt}"
-    else:
-        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
-                   f"{cfg.train.seed}), untrained")
+    return model, weights_note(cfg, args.ckpt)
+
+
+def _stream(args) -> int:
+    from pmcore.replay import check_scenario, run_stream
+    from pmtorch.device import select_device
+    from pmtorch.model import Forecaster
+
+    check_scenario(args.scenario)  # before the model is built
+    cfg = _config(args)
+    device, msg = select_device(args.device)
+    model, weights = _model_and_weights(args, cfg)
     model.to(device)
     with _lock(Path(args.out), "pmtorch stream", True):
         summary = run_stream(args, cfg, lambda: Forecaster(model), "pmtorch stream",
@@ -336,18 +342,9 @@ def _stream(args) -> int:
 
 def _export(args) -> int:
     from pmtorch.export import export_onnx, onnx_paths
-    from pmtorch.model import build_model
 
     cfg = _config(args)
-    model = build_model(cfg, seed=cfg.train.seed)
-    if args.ckpt:
-        from pmtorch.checkpoint import restore_checkpoint
-
-        restore_checkpoint(args.ckpt, model, restore_rng=False)
-        weights = f"weights of checkpoint {args.ckpt}"
-    else:
-        weights = (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed "
-                   f"{cfg.train.seed}), untrained")
+    model, weights = _model_and_weights(args, cfg)
     print(f"pmtorch export: {weights}")
     manifest = export_onnx(model, args.out, static=args.static, weights=weights)
     paths = onnx_paths(args.out)
