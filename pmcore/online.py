@@ -42,7 +42,7 @@ from pmcore.geometry import to_global
 from pmcore.ingest import COMBINED_TYPE, FINE_TYPES, MAX_ABS_POSITION, MAX_SPEED, IngestReport
 from pmcore.metrics import softmax
 
-__all__ = ["OnlineInputError", "Observations", "OnlineReport", "OnlineFrame", "OnlineScene",
+__all__ = ["forecast", "OnlineInputError", "Observations", "OnlineReport", "OnlineFrame", "OnlineScene",
            "Prediction", "to_prediction", "memory_break", "MAX_RELATIVE_TIME"]
 
 # frame timestamps are float32: beyond this many seconds from the time origin they lose ms
@@ -334,3 +334,22 @@ def memory_break(last: tuple[str, float] | None, frame: OnlineFrame) -> str | No
     if not frame.t > last[1]:
         return f"time {frame.t:.3f} s is not after the previous frame's {last[1]:.3f} s"
     return None
+
+
+def forecast(forecaster, frame: OnlineFrame, host_step) -> Prediction:
+    """Both twins' `Forecaster.forecast`: the memory is reset first when memory_break says it
+    cannot carry, then `host_step(frame.arrays)` (the twin's step, outputs as NumPy) and
+    to_prediction. Sets the forecaster's `last_timing` (model and to-global milliseconds) and
+    the (focal track, t) the next call is checked against."""
+    import time
+
+    if memory_break(forecaster._last, frame) is not None:
+        forecaster.reset()
+    t0 = time.perf_counter()
+    out = host_step(frame.arrays)
+    t1 = time.perf_counter()
+    pred = to_prediction(frame, out)
+    forecaster.last_timing = {"model": round((t1 - t0) * 1e3, 3),
+                              "global": round((time.perf_counter() - t1) * 1e3, 3)}
+    forecaster._last = (frame.focal_track_id, frame.t)
+    return pred

@@ -335,19 +335,9 @@ class Forecaster:
         """A pmcore.online.OnlineFrame -> its Prediction (global coordinates, float64).
 
         The memory is reset first when pmcore.online.memory_break says it cannot carry (another
-        focal track, time not moving on). `last_timing`: model and to-global milliseconds.
+        focal track, time not moving on). `last_timing`: model and to-global milliseconds
+        (pmcore.online.forecast, shared by both twins).
         """
-        import time
+        from pmcore.online import forecast
 
-        from pmcore.online import memory_break, to_prediction
-
-        if memory_break(self._last, frame) is not None:
-            self.reset()
-        t0 = time.perf_counter()
-        out = {k: v.cpu().numpy() for k, v in self.step(frame.arrays).items()}
-        t1 = time.perf_counter()
-        pred = to_prediction(frame, out)
-        self.last_timing = {"model": round((t1 - t0) * 1e3, 3),
-                            "global": round((time.perf_counter() - t1) * 1e3, 3)}
-        self._last = (frame.focal_track_id, frame.t)
-        return pred
+        return forecast(self, frame, lambda arrays: {k: v.cpu().numpy() for k, v in self.step(arrays).items()})
