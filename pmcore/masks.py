@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["neighborhood_mask", "lane_bn_mask", "LANE_BN_ROWS"]
+__all__ = ["neighborhood_mask", "lane_bn_mask", "last_lane_slot", "LANE_BN_ROWS"]
 
 LANE_BN_ROWS = ("upstream", "real")
 
@@ -26,13 +26,21 @@ def neighborhood_mask(length: int, kernel: int) -> np.ndarray:
     return (j[None, :] >= start[:, None]) & (j[None, :] < start[:, None] + kernel)
 
 
-def lane_bn_mask(lane_key_valid, rule: str = "upstream"):
+def last_lane_slot(lane_key_valid):
+    """() : the frame's batch maximum of lanes, the highest real slot number (1-based; 0 when
+    no scene has a lane). Slot numbers 1..M are the cumulative sum of an all-True mask (array
+    methods only: NumPy, JAX and torch arrays alike)."""
+    return ((lane_key_valid | True).cumsum(-1) * lane_key_valid).max()
+
+
+def lane_bn_mask(lane_key_valid, rule: str = "upstream", last=None):
     """(B, M) bool: the lane slots whose points the lane encoder's BatchNorm counts in training.
 
     "upstream": every slot below the frame's batch maximum of lanes (the last real slot of any
     scene, plus one), the rows upstream's per-frame collate would have made, however far the
     batch is padded beyond them. Padded slots below that maximum hold all-zero inputs and are
-    counted, as upstream counts them. "real": the real lanes only.
+    counted, as upstream counts them. "real": the real lanes only. last: the batch maximum to
+    use instead of this array's (data parallelism: the maximum over every process's batch).
 
     Written with array methods and operators only, so that NumPy, JAX (under jit) and torch
     arrays give their own kind back: slot numbers 1..M are the cumulative sum of an all-True
@@ -43,5 +51,4 @@ def lane_bn_mask(lane_key_valid, rule: str = "upstream"):
     if rule != "upstream":
         raise ValueError(f"lane BatchNorm rows must be one of {list(LANE_BN_ROWS)}, got {rule!r}")
     slot = (lane_key_valid | True).cumsum(-1)                 # (B, M): 1 .. M
-    last = (slot * lane_key_valid).max()                      # highest real slot number
-    return slot <= last
+    return slot <= (last_lane_slot(lane_key_valid) if last is None else last)

@@ -16,7 +16,7 @@ from torch import nn
 from pmcore.batching import pack_size
 from pmcore.config import Config
 from pmcore.llm_weights import resolve_llm_weights
-from pmcore.masks import lane_bn_mask
+from pmcore.masks import lane_bn_mask, last_lane_slot
 
 from .agent_encoder import AgentEncoder
 from .decoder import DensePredictor, MultimodalDecoder, PredictionHead
@@ -141,11 +141,10 @@ class PanguMotion(nn.Module):
                   and dist.is_initialized())
         if not synced:
             return lane_bn_mask(lane_key_valid, rule).reshape(B * M), 0
-        slot = torch.arange(1, M + 1, device=lane_key_valid.device).expand(B, M)
-        last = (slot * lane_key_valid).max().reshape(1).to(torch.int64)
+        last = last_lane_slot(lane_key_valid).reshape(1).to(torch.int64)
         dist.all_reduce(last, op=dist.ReduceOp.MAX, group=norm.sync_group or dist.group.WORLD)
         g = int(last.item())
-        return (slot <= g).reshape(B * M), B * max(0, g - M)
+        return lane_bn_mask(lane_key_valid, rule, last=g).reshape(B * M), B * max(0, g - M)
 
     def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
                 taps: bool = False, need_memory: bool = True):
