@@ -156,6 +156,9 @@ class ModelConfig:
         smallest of `pmcore.batching.pack_sizes` that holds them (padding rows dropped, of
         multiplicity 0 in the statistics), as it does the frozen block's packed rows
         (`PM_PACK_BUCKETS`, pmtorch.packing.bucketed_rows).
+      fast: run each twin's fast implementations (pmjax/fast/, pmtorch/fast/) in place of the
+        reference modules they stand in for; false runs the reference tree alone. Both give the
+        same outputs to float32 rounding.
     """
 
     embed_dim: int = 128
@@ -187,6 +190,7 @@ class ModelConfig:
     bn_eps: float = 1e-5
     lane_bn_rows: str = "upstream"
     pack_encoders: bool = True
+    fast: bool = True
 
     def __post_init__(self):
         _require("model", self, "positive", "embed_dim", "num_heads", "mlp_ratio", "num_modes",
