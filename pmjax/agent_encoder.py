@@ -13,10 +13,10 @@ from flax import nnx
 from pmcore.config import ModelConfig
 from pmcore.fpn import fpn_suffix_starts, interpolation_matrix
 from pmcore.masks import neighborhood_mask
-from pmjax.layers import Block, LayerNorm, conv1d, split_key
+from pmjax.layers import Block, Conv1d, LayerNorm, split_key
 
-__all__ = ["AgentEncoder", "AgentLevel", "Downsample", "interpolate_linear", "interpolation_matrix",
-           "fpn_suffix_starts", "level_lengths"]
+__all__ = ["interpolate_linear", "Downsample", "AgentLevel", "AgentEncoder", "level_lengths",
+           "interpolation_matrix", "fpn_suffix_starts"]
 
 
 def interpolate_linear(x, length: int):
@@ -38,63 +38,69 @@ def level_lengths(T: int, levels: int) -> list[int]:
 class Downsample(nnx.Module):
     """Conv1d(d -> 2d, k3, s2, p1, no bias) then LayerNorm(2d). (n, L, d) -> (n, L', 2d)."""
 
-    def __init__(self, dim: int, eps: float, *, rngs: nnx.Rngs):
-        self.reduction = conv1d(dim, 2 * dim, 3, stride=2, padding=1, bias=False, rngs=rngs)
-        self.norm = LayerNorm(2 * dim, eps, rngs=rngs)
+    def __init__(self, dim: int, ln_eps: float, *, rngs: nnx.Rngs):
+        self.reduction = Conv1d(dim, 2 * dim, 3, stride=2, padding=1, bias=False, rngs=rngs)
+        self.norm = LayerNorm(2 * dim, ln_eps, rngs=rngs)
 
     def __call__(self, x):
         return self.norm(self.reduction(x))
 
 
 class AgentLevel(nnx.Module):
-    """`blocks` (attention over time, banded for "neighborhood") and an optional `downsample`."""
+    """`depth` attention blocks (neighbourhood-masked or full), then an optional Downsample.
 
-    def __init__(self, dim: int, depth: int, heads: int, kernel: int, cfg: ModelConfig,
-                 drop_paths, downsample: bool, *, rngs: nnx.Rngs):
+    Returns (next level input (n, L', 2d) or None, this level's output (n, L, d)).
+    """
+
+    def __init__(self, dim: int, depth: int, heads: int, kernel: int, mlp_ratio: float,
+                 drop_paths: list[float], downsample: bool, neighborhood: bool,
+                 drop: float, attn_drop: float, ln_eps: float, *, rngs: nnx.Rngs):
         self.blocks = nnx.List([
-            Block(dim, heads, cfg.agent_mlp_ratio, bias=True, eps=cfg.ln_eps, drop=cfg.dropout,
-                  attn_drop=cfg.attn_dropout, proj_drop=cfg.dropout, drop_path=float(dp),
-                  qkv_init="xavier_fused3", rngs=rngs)
-            for dp in drop_paths])
-        if downsample:
-            self.downsample = Downsample(dim, cfg.ln_eps, rngs=rngs)
-        else:
-            self.downsample = None
+            Block(dim, heads, mlp_ratio, bias=True, drop=drop, attn_drop=attn_drop,
+                  drop_path=float(drop_paths[j]), ln_eps=ln_eps, proj_drop=drop, rngs=rngs)
+            for j in range(depth)])
+        self.downsample = Downsample(dim, ln_eps, rngs=rngs) if downsample else None
         self.kernel = kernel
-        self.neighborhood = cfg.agent_attention == "neighborhood"
+        self.neighborhood = neighborhood
 
     def __call__(self, x, key=None):
-        """x (n, L, d) -> (xo (n, L, d) before downsampling, next (n, L', 2d) or None)."""
-        mask = jnp.asarray(neighborhood_mask(x.shape[1], self.kernel)) if self.neighborhood else None
+        mask = None
+        if self.neighborhood:
+            mask = jnp.asarray(neighborhood_mask(x.shape[1], self.kernel))
         for blk, k in zip(self.blocks, split_key(key, len(self.blocks))):
             x = blk(x, mask=mask, key=k)
-        return x, (self.downsample(x) if self.downsample is not None else None)
+        return (self.downsample(x) if self.downsample is not None else None), x
 
 
 class AgentEncoder(nnx.Module):
-    """(n, T, agent_in_chans) history features -> (n, D) agent features (last FPN step)."""
+    """hist_embed: (n, T, C_in) -> (n, D)."""
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
-        dims, depths = cfg.agent_dims, cfg.agent_depths
-        D = cfg.embed_dim
-        self.embed = conv1d(cfg.agent_in_chans, dims[0], 3, padding=1, rngs=rngs)
-        dpr = np.linspace(0.0, cfg.agent_drop_path, sum(depths))
-        levels, start = [], 0
-        for i, (d, depth) in enumerate(zip(dims, depths)):
-            levels.append(AgentLevel(d, depth, cfg.agent_heads[i], cfg.agent_kernels[i], cfg,
-                                     dpr[start:start + depth], i < len(dims) - 1, rngs=rngs))
-            start += depth
+        dims, D = cfg.agent_dims, cfg.embed_dim
+        self.embed = Conv1d(cfg.agent_in_chans, dims[0], 3, padding=1, rngs=rngs)
+        total = sum(cfg.agent_depths)
+        rates = np.linspace(0, cfg.agent_drop_path, total).tolist()
+        levels, k = [], 0
+        for i, dim in enumerate(dims):
+            depth = cfg.agent_depths[i]
+            levels.append(AgentLevel(
+                dim, depth, cfg.agent_heads[i], cfg.agent_kernels[i], cfg.agent_mlp_ratio,
+                rates[k:k + depth], downsample=i < len(dims) - 1,
+                neighborhood=cfg.agent_attention == "neighborhood", drop=cfg.dropout,
+                attn_drop=cfg.attn_dropout, ln_eps=cfg.ln_eps, rngs=rngs))
+            k += depth
         self.levels = nnx.List(levels)
         self.norms = nnx.List([LayerNorm(d, cfg.ln_eps, rngs=rngs) for d in dims])
-        self.lateral_convs = nnx.List([conv1d(d, D, 3, padding=1, rngs=rngs) for d in dims])
-        self.fpn_conv = conv1d(D, D, 3, padding=1, rngs=rngs)
+        self.lateral_convs = nnx.List([Conv1d(d, D, 3, padding=1, rngs=rngs) for d in dims])
+        self.fpn_conv = Conv1d(D, D, 3, padding=1, rngs=rngs)
 
     def __call__(self, x, key=None):
         x = self.embed(x)                                        # (n, T, C0)
         outs = []
         for level, norm, k in zip(self.levels, self.norms, split_key(key, len(self.levels))):
-            xo, x = level(x, key=k)
+            nxt, xo = level(x, key=k)
             outs.append(norm(xo))                                # (n, L_i, C_i)
+            x = nxt
         # Upstream computes the whole FPN and keeps its last step; only the steps that step
         # depends on are computed here (the same sums; the full maps were a third of the
         # encoder's FLOPs). lat[i]: level i's steps a_i .. L_i - 1.

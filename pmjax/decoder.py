@@ -11,12 +11,13 @@ __all__ = ["PredictionHead", "MultimodalDecoder", "DensePredictor"]
 
 
 class PredictionHead(nnx.Module):
-    """fc1 -> ReLU -> fc2 -> ReLU -> fc3. (..., d_in) -> (..., d_out)."""
+    """fc1 -> ReLU -> fc2 -> ReLU -> fc3: (..., D) -> (..., out). init (pmjax only): the
+    `pmjax.layers.linear` init of its layers."""
 
-    def __init__(self, d_in: int, d_out: int, *, init: str = "xavier", rngs: nnx.Rngs):
-        self.fc1 = linear(d_in, 256, init=init, rngs=rngs)
+    def __init__(self, dim: int, out: int, *, init: str = "xavier", rngs: nnx.Rngs):
+        self.fc1 = linear(dim, 256, init=init, rngs=rngs)
         self.fc2 = linear(256, 128, init=init, rngs=rngs)
-        self.fc3 = linear(128, d_out, init=init, rngs=rngs)
+        self.fc3 = linear(128, out, init=init, rngs=rngs)
 
     def __call__(self, x):
         return self.fc3(jax.nn.relu(self.fc2(jax.nn.relu(self.fc1(x)))))

@@ -1,15 +1,8 @@
-"""Lane encoder (UPSTREAM_SPEC B.3): a PointNet over each lane's points.
+"""Lane encoder: a PointNet over the P centreline points (UPSTREAM_SPEC B.3).
 
-Shape letters: n = B*M lanes, P points, R = n*P point rows, D = model.embed_dim.
-
-Inside the encoder the points are channel-major, (C, n, P), unlike the rest of the model
-(docs/PERFORMANCE.md item 22); the module tree and the leaves (kernel (in, out), bias) are the
-same as the point-major twin's, and so are the sums. Each product is `kernel^T @ h` with h
-(in, R); its gradients are `dkernel = h @ dy^T`, which contracts the R point rows on the minor
-axis of both operands, and `dh = kernel @ dy`. Point-major (h (R, in), as in pmtorch), the
-weight gradient contracts the major axis of both, and XLA:CPU first wrote a transposed copy
-of each 12800-row activation (on one thread, fused into the BatchNorm backward) for an Eigen
-dot: the encoder's forward and backward took 20 % longer.
+Input (n, P, C_in) with channels [x - cx, y - cy, valid]; output (n, D). n = B*M lane rows,
+padded lanes included; which of them count toward the BatchNorm statistics is the caller's
+`weight` (pmcore.masks.lane_bn_mask: upstream's rows by default).
 """
 
 from __future__ import annotations
@@ -21,61 +14,52 @@ from flax import nnx
 from pmcore.config import ModelConfig
 from pmjax.layers import BatchNorm, linear
 
-__all__ = ["LaneEncoder", "PointMlp"]
-
-
-def _mm_t(kernel, h):
-    """kernel (in, out) applied to channel-major h (in, R): kernel^T @ h -> (out, R)."""
-    return jax.lax.dot_general(kernel, h, (((0,), (0,)), ((), ())))
+__all__ = ["PointMlp", "LaneEncoder"]
 
 
 class PointMlp(nnx.Module):
-    """fc1 -> BatchNorm -> ReLU -> fc2, per point (the upstream k=1 Conv1d stack).
+    """fc1 -> BatchNorm over all n*P points -> ReLU -> fc2, per point: (n, P, I) -> (n, P, O).
+    The upstream k=1 Conv1d stack, with the torch Conv1d default init U(+-1/sqrt(fan_in)) (B.9)."""
 
-    The k=1 convs keep the torch Conv1d default init U(+-1/sqrt(fan_in)) (B.9).
-    """
+    def __init__(self, c_in: int, hidden: int, c_out: int, momentum: float, eps: float, *,
+                 rngs: nnx.Rngs):
+        self.fc1 = linear(c_in, hidden, init="torch", rngs=rngs)
+        self.norm = BatchNorm(hidden, eps=eps, momentum=momentum)
+        self.fc2 = linear(hidden, c_out, init="torch", rngs=rngs)
 
-    def __init__(self, d_in: int, hidden: int, d_out: int, cfg: ModelConfig, *, rngs: nnx.Rngs):
-        self.fc1 = linear(d_in, hidden, init="torch", rngs=rngs)
-        self.norm = BatchNorm(hidden, cfg.bn_momentum, cfg.bn_eps)
-        self.fc2 = linear(hidden, d_out, init="torch", rngs=rngs)
-
-    def __call__(self, x, train: bool = False, shared=None, weight=None):
-        """x (d_in, n, P), channel-major -> (d_out, n, P). BatchNorm statistics over the n*P
-        points, lane i counted weight[i] times (weight (n,); default every lane once).
-
-        shared (d_s, n): per-lane features that upstream broadcasts over P and concatenates
-        before x; fc1's kernel rows are split so that `W[:d_s]^T @ shared` is computed once per
-        lane instead of once per point (the same sums: a third of the lane encoder's FLOPs).
-        """
-        c, n, p = x.shape
-        w, b = self.fc1.kernel[...], self.fc1.bias[...]
-        rows = x.reshape(c, n * p)                                               # (d_in, R)
+    def __call__(self, x, shared=None, weight=None, train: bool = False):
+        """x (n, P, I) -> (n, P, O). weight (n,): lane i counts weight[i] times in the BatchNorm
+        statistics (see LaneEncoder). shared (n, I_s): per-lane features that upstream
+        broadcasts over P and concatenates before x; fc1's kernel rows are split so that
+        `shared @ W[:I_s]` is computed once per lane instead of once per point (the same
+        sums; a third of the lane encoder's FLOPs)."""
+        n, p, _ = x.shape
         if shared is None:
-            h = _mm_t(w, rows) + b[:, None]                                      # (hidden, R)
+            h = self.fc1(x)
         else:
-            d_s = shared.shape[0]
-            per_lane = _mm_t(w[:d_s], shared) + b[:, None]                      # (hidden, n)
-            h = (_mm_t(w[d_s:], rows).reshape(-1, n, p) + per_lane[:, :, None]).reshape(-1, n * p)
-        w = None if weight is None else jnp.repeat(weight, p)                 # (R,) per point
-        h = jax.nn.relu(self.norm(h, train=train, axis=0, weight=w))
-        y = _mm_t(self.fc2.kernel[...], h) + self.fc2.bias[...][:, None]         # (d_out, R)
-        return y.reshape(-1, n, p)
+            d_s, w = shared.shape[-1], self.fc1.kernel[...]
+            per_lane = shared @ w[:d_s] + self.fc1.bias[...]            # (n, hidden)
+            h = x @ w[d_s:] + per_lane[:, None]                         # (n, P, hidden)
+        h = h.reshape(n * p, -1)                                        # (n*P, hidden)
+        if weight is not None:
+            weight = jnp.repeat(weight, p)                              # (n*P,) per point
+        h = jax.nn.relu(self.norm(h, weight, train=train)).reshape(n, p, -1)
+        return self.fc2(h)
 
 
 class LaneEncoder(nnx.Module):
-    """(n, P, lane_in_chans) -> (n, D)."""
+    """lane_embed: first_conv, max-pool, [global, per-point] concat, second_conv, max-pool."""
 
     def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
-        self.first_conv = PointMlp(cfg.lane_in_chans, 128, 256, cfg, rngs=rngs)
-        self.second_conv = PointMlp(512, 256, cfg.embed_dim, cfg, rngs=rngs)
+        m, e = cfg.bn_momentum, cfg.bn_eps
+        self.first_conv = PointMlp(cfg.lane_in_chans, 128, 256, m, e, rngs=rngs)
+        self.second_conv = PointMlp(512, 256, cfg.embed_dim, m, e, rngs=rngs)
 
-    def __call__(self, x, train: bool = False, weight=None):
-        """x (n, P, C_in) -> (n, D). weight (n,): lane i counts weight[i] times in the
-        BatchNorm statistics in training (pmcore.masks.lane_bn_mask; default: every lane)."""
-        x = jnp.transpose(x, (2, 0, 1))                                  # (C_in, n, P)
-        h = self.first_conv(x, train=train, weight=weight)               # (256, n, P)
-        g = jnp.max(h, axis=2)                                           # (256, n)
-        # upstream: second_conv(concat([broadcast(g), h], -1)), g's rows of fc1 once per lane
-        h = self.second_conv(h, train=train, shared=g, weight=weight)    # (D, n, P)
-        return jnp.max(h, axis=2).T                                      # (n, D)
+    def __call__(self, x, weight=None, train: bool = False):
+        """x (n, P, C_in) -> (n, D). weight (n,): lane i stands for weight[i] identical lanes
+        in the BatchNorm statistics (in training; the output rows are per lane either way)."""
+        h = self.first_conv(x, weight=weight, train=train)             # (n, P, 256)
+        g = jnp.max(h, axis=1)                                          # (n, 256)
+        # upstream: second_conv(concat([broadcast(g), h], -1)); g's part of fc1 once per lane
+        h = self.second_conv(h, shared=g, weight=weight, train=train)  # (n, P, D)
+        return jnp.max(h, axis=1)                                       # (n, D)

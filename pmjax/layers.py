@@ -15,8 +15,10 @@ import numpy as np
 from flax import nnx
 
 __all__ = [
-    "Frozen", "FrozenCopy", "split_key", "keep_mask", "uniform_init", "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "Linear", "linear", "Conv1d", "conv1d", "layer_norm",
-    "LayerNorm", "BatchNorm", "Mlp", "Attention", "Block",
+    "Frozen", "FrozenCopy", "split_key", "split_key_array", "keep_mask", "uniform_init",
+    "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear",
+    "Conv1d", "layer_norm", "LayerNorm", "BatchNorm", "Mlp", "attention_probs",
+    "attention_values", "Attention", "Block",
 ]
 
 
@@ -98,7 +100,7 @@ def _key_words(key):
     return _fmix32(a), b
 
 
-def keep_mask(key, shape, p: float):
+def keep_mask(shape, p: float, key):
     """Bool mask of `shape`, each entry False with probability p, a pure function of `key`.
 
     Counter-based: entry i is kept when fmix32(fmix32(i * golden + a) ^ b) >= round(p 2^32),
@@ -118,25 +120,25 @@ def keep_mask(key, shape, p: float):
     return h >= jnp.uint32(threshold)
 
 
-def dropout(x, rate: float, key):
-    """Inverted dropout (zero with probability rate, scale 1 / (1 - rate)) with `keep_mask`;
-    identity when key is None or rate == 0."""
-    if key is None or rate <= 0.0:
+def dropout(x, p: float, key):
+    """Inverted dropout (zero with probability p, scale 1 / (1 - p)) with `keep_mask`;
+    identity when key is None or p == 0 (pmtorch: unless training)."""
+    if key is None or p <= 0.0:
         return x
-    if rate >= 1.0:
+    if p >= 1.0:
         return jnp.zeros_like(x)
-    keep = keep_mask(key, x.shape, rate)
-    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
+    keep = keep_mask(x.shape, p, key)
+    return jnp.where(keep, x / (1.0 - p), 0.0).astype(x.dtype)
 
 
-def drop_path(x, rate: float, key):
+def drop_path(x, p: float, key):
     """Per-sample stochastic depth on axis 0, scaled by 1 / keep; identity without a key."""
-    if key is None or rate <= 0.0:
+    if key is None or p <= 0.0:
         return x
-    if rate >= 1.0:
+    if p >= 1.0:
         return jnp.zeros_like(x)
-    keep = keep_mask(key, (x.shape[0],) + (1,) * (x.ndim - 1), rate)
-    return jnp.where(keep, x / (1.0 - rate), 0.0).astype(x.dtype)
+    keep = keep_mask((x.shape[0],) + (1,) * (x.ndim - 1), p, key)
+    return jnp.where(keep, x / (1.0 - p), 0.0).astype(x.dtype)
 
 
 def gelu(x):
@@ -183,28 +185,10 @@ def xavier_init():
 _uniform = uniform_init
 
 
-class Linear(nnx.Linear):
-    """nnx.Linear (the same leaves, kernel (in, out) and bias) applied to its input flattened to
-    rows, (..., in) -> (R, in) -> (..., out).
-
-    The same sums. What changes is the weight gradient's product: autodiff of the product on a
-    (B, L, in) input contracts two axes, B and L, of both operands, and XLA:CPU then fused a
-    transposed copy of the cotangent into the elementwise fusion that produces it (dropout's
-    mask hash and the norms' backward, evaluated per element in the transposed order). On
-    rows it is one (in, R) x (R, out) product. A transformer block's forward and backward got
-    6-16 % faster (docs/PERFORMANCE.md item 23).
-    """
-
-    def __call__(self, inputs, out_sharding=None):
-        if inputs.ndim <= 2:
-            return super().__call__(inputs, out_sharding)
-        y = super().__call__(inputs.reshape(-1, inputs.shape[-1]), out_sharding)
-        return y.reshape(*inputs.shape[:-1], y.shape[-1])
-
-
 def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
-           rngs: nnx.Rngs) -> Linear:
-    """A Linear with an upstream initialisation (UPSTREAM_SPEC B.9, C.4).
+           rngs: nnx.Rngs) -> nnx.Linear:
+    """An nnx.Linear (kernel (in, out), bias) with an upstream initialisation (UPSTREAM_SPEC
+    B.9, C.4), drawn when it is built (see docs/ARCHITECTURE.md, "Initialisation").
 
     init: "xavier" (xavier-uniform kernel, zero bias), "xavier_fused3" (xavier on a fused
     (3*d_out, d_in) qkv matrix, zero bias), "torch" (torch default: kernel and bias
@@ -223,42 +207,19 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
         k = b = zeros
     else:
         raise ValueError(f"unknown linear init {init!r}")
-    return Linear(d_in, d_out, use_bias=bias, kernel_init=k, bias_init=b, rngs=rngs)
+    return nnx.Linear(d_in, d_out, use_bias=bias, kernel_init=k, bias_init=b, rngs=rngs)
 
 
-class Conv1d(nnx.Module):
-    """1-D convolution on (B, L, C) with nnx.Conv's leaves: kernel (K, I, O), bias (O,).
+class Conv1d(nnx.Conv):
+    """torch.nn.Conv1d's arguments on (B, L, C) inputs: nnx.Conv's leaves kernel (K, I, O),
+    bias (O,), torch's default init U(+-1/sqrt(I * K)) for both."""
 
-    im2col: the K shifted (strided) slices concatenated to (B, L', K*I) and one matmul of its
-    B*L' rows with the (K*I, O) kernel (rows, like Linear, so that the weight gradient
-    contracts one axis). On XLA:CPU this beat lax.conv_general_dilated (whose kernel- and
-    input-gradient convolutions were ~0.3 s of a RealMotion train step) and K separate
-    shifted matmuls (docs/PERFORMANCE.md, "pmjax step profile"). torch Conv1d default init
-    U(+-1/sqrt(I * K)).
-    """
-
-    def __init__(self, c_in: int, c_out: int, kernel: int = 3, *, stride: int = 1,
-                 padding: int = 1, bias: bool = True, rngs: nnx.Rngs):
-        init = uniform_init(1.0 / math.sqrt(c_in * kernel))
-        self.kernel = nnx.Param(init(rngs.params(), (kernel, c_in, c_out)))
-        self.bias = nnx.Param(init(rngs.params(), (c_out,))) if bias else None
-        self.stride, self.padding, self.kernel_size = stride, padding, kernel
-
-    def __call__(self, x):
-        K, s, p = self.kernel_size, self.stride, self.padding
-        w = self.kernel[...]
-        out_len = (x.shape[1] + 2 * p - K) // s + 1
-        xp = jnp.pad(x, ((0, 0), (p, p), (0, 0)))
-        cols = jnp.concatenate([xp[:, k:k + s * (out_len - 1) + 1:s] for k in range(K)], -1)
-        # one (B*L', K*I) x (K*I, O) product on rows, as in Linear (item 24)
-        y = jnp.dot(cols.reshape(-1, cols.shape[-1]), w.reshape(K * w.shape[1], w.shape[2]),
-                    precision=jax.lax.Precision.HIGHEST).reshape(x.shape[0], out_len, -1)
-        return y + self.bias[...] if self.bias is not None else y
-
-
-def conv1d(c_in: int, c_out: int, kernel: int = 3, *, stride: int = 1, padding: int = 1,
-           bias: bool = True, rngs: nnx.Rngs) -> Conv1d:
-    return Conv1d(c_in, c_out, kernel, stride=stride, padding=padding, bias=bias, rngs=rngs)
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, stride: int = 1,
+                 padding: int = 0, bias: bool = True, *, rngs: nnx.Rngs):
+        init = uniform_init(1.0 / math.sqrt(in_channels * kernel_size))
+        super().__init__(in_channels, out_channels, (kernel_size,), (stride,),
+                         padding=[(padding, padding)], use_bias=bias, kernel_init=init,
+                         bias_init=init, rngs=rngs)
 
 
 def layer_norm(x, eps: float):
@@ -275,15 +236,15 @@ def LayerNorm(dim: int, eps: float, *, rngs: nnx.Rngs) -> nnx.LayerNorm:
 
 
 class BatchNorm(nnx.Module):
-    """BatchNorm with torch semantics over every axis but the channel axis (the last by default).
+    """torch BatchNorm1d over (n, C) rows (any leading axes; channels last).
 
     Training: normalise with the biased batch variance, update running stats as
     `new = (1 - momentum) * old + momentum * batch`, with the unbiased variance for `var`.
     Eval: normalise with the running stats. Leaves: scale, bias (Param), mean, var (BatchStat).
     """
 
-    def __init__(self, dim: int, momentum: float, eps: float):
-        one, zero = np.ones((dim,), np.float32), np.zeros((dim,), np.float32)
+    def __init__(self, num_features: int, eps: float = 1e-5, momentum: float = 0.1):
+        one, zero = np.ones((num_features,), np.float32), np.zeros((num_features,), np.float32)
         self.scale = nnx.Param(jnp.asarray(one))
         self.bias = nnx.Param(jnp.asarray(zero))
         self.mean = nnx.BatchStat(jnp.asarray(zero))
@@ -291,13 +252,14 @@ class BatchNorm(nnx.Module):
         self.momentum = momentum
         self.eps = eps
 
-    def __call__(self, x, train: bool = False, axis: int = -1, weight=None):
-        """x (..., C) -> (..., C); with axis=0, x (C, ...) -> (C, ...).
-
-        weight (training only): x's shape without the channel axis, or broadcastable to it;
+    def __call__(self, x, weight=None, train: bool = False):
+        """x (..., C) -> (..., C). weight (training only): x's shape without the channel axis;
         row i counts weight[i] times in the batch statistics (0 leaves it out). Without it
-        every row counts once.
-        """
+        every row counts once."""
+        return self.over_axis(x, -1, weight, train)
+
+    def over_axis(self, x, axis: int, weight=None, train: bool = False):
+        """`__call__` with the channels on `axis` (pmjax.fast's channel-major lane encoder)."""
         axis = axis % x.ndim
         axes = tuple(a for a in range(x.ndim) if a != axis)
         shape = tuple(-1 if a == axis else 1 for a in range(x.ndim))     # per-channel broadcast
@@ -325,42 +287,76 @@ class BatchNorm(nnx.Module):
 
 
 class Mlp(nnx.Module):
-    """fc1 -> act -> dropout -> fc2 -> dropout. (..., in) -> (..., out)."""
+    """fc1 -> act -> dropout -> fc2 -> dropout; exact (erf) GELU. (..., in) -> (..., out).
+    init: the `linear` init of both layers (pmjax only, see `linear`)."""
 
-    def __init__(self, d_in: int, hidden: int, d_out: int, *, act: str = "gelu",
-                 drop: float = 0.0, init: str = "xavier", rngs: nnx.Rngs):
-        self.fc1 = linear(d_in, hidden, init=init, rngs=rngs)
-        self.fc2 = linear(hidden, d_out, init=init, rngs=rngs)
+    def __init__(self, in_features: int, hidden: int, out_features: int | None = None,
+                 act: str = "gelu", drop: float = 0.0, *, init: str = "xavier", rngs: nnx.Rngs):
+        self.fc1 = linear(in_features, hidden, init=init, rngs=rngs)
+        self.fc2 = linear(hidden, out_features or in_features, init=init, rngs=rngs)
+        if act not in ("gelu", "relu"):
+            raise ValueError(f"Mlp act must be gelu or relu, got {act!r}")
         self.act = act
         self.drop = drop
 
     def __call__(self, x, key=None):
         k1, k2 = split_key(key, 2)
-        h = self.fc1(x)
-        h = gelu(h) if self.act == "gelu" else jax.nn.relu(h)
-        h = dropout(h, self.drop, k1)
-        return dropout(self.fc2(h), self.drop, k2)
+        x = self.fc1(x)
+        x = gelu(x) if self.act == "gelu" else jax.nn.relu(x)
+        x = dropout(x, self.drop, k1)
+        x = self.fc2(x)
+        return dropout(x, self.drop, k2)
+
+
+def attention_probs(q, k, allowed):
+    """Softmax attention probabilities of q (B, Lq, H, Dh) against k (B, Lk, Hkv, Dh): KV
+    head g serves query heads g*r .. g*r+r-1 (r = H / Hkv). allowed: bool, broadcastable to
+    (B, H, Lq, Lk), True = may attend; a query row with no allowed key gets zeros. Scores
+    scaled by Dh^-0.5, accumulated and soft-maxed in float32 (float64 inputs: float64)
+    -> (B, H, Lq, Lk)."""
+    rep = q.shape[2] // k.shape[2]
+    if rep > 1:
+        k = jnp.repeat(k, rep, axis=2)                                     # (B, Lk, H, Dh)
+    acc = jnp.promote_types(q.dtype, jnp.float32)                       # float32 or wider
+    s = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=acc) * q.shape[-1] ** -0.5
+    s = jnp.where(allowed, s, -jnp.inf)
+    smax = jnp.max(s, axis=-1, keepdims=True)
+    smax = jnp.where(jnp.isfinite(smax), smax, 0.0)
+    e = jnp.where(allowed, jnp.exp(s - smax), 0.0)
+    denom = jnp.sum(e, axis=-1, keepdims=True)
+    return e / jnp.where(denom > 0, denom, 1.0)
+
+
+def attention_values(p, v):
+    """p (B, H, Lq, Lk) (`attention_probs`, in v's dtype), v (B, Lk, Hkv, Dh) -> (B, Lq, H*Dh),
+    accumulated in float32 (float64 inputs: float64)."""
+    rep = p.shape[1] // v.shape[2]
+    if rep > 1:
+        v = jnp.repeat(v, rep, axis=2)
+    acc = jnp.promote_types(v.dtype, jnp.float32)
+    o = jnp.einsum("bhqk,bkhd->bqhd", p, v, preferred_element_type=acc)
+    return o.reshape(o.shape[0], o.shape[1], -1)
 
 
 class Attention(nnx.Module):
-    """Multi-head attention with separate q/k/v/out projections, boolean masks and GQA.
+    """Multi-head (grouped-query) attention with separate q/k/v/out projections.
 
-    `attn(x, kv=None, kv_valid=None, mask=None)`: x (B, Lq, D), kv (B, Lk, D) (default x),
-    kv_valid (B, Lk) True = real key, mask (Lq, Lk) or (B, Lq, Lk) True = may attend.
-    A query row with no allowed key yields zeros. Softmax in float32 (float64 inputs: float64).
-    qkv_init / out_init: `linear` init names (biases start at zero either way).
+    `attn(x (B, Lq, D), kv (B, Lk, D) = x, kv_valid (B, Lk) bool, mask (Lq, Lk) | (B, Lq, Lk)
+    bool) -> (B, Lq, D)`. True in kv_valid / mask means "may attend". A query row with no
+    allowed key yields zeros (then out_proj). KV head g serves query heads g*r .. g*r+r-1.
+    qkv_init / out_init (pmjax only): `linear` init names (biases start at zero either way).
     """
 
-    def __init__(self, dim: int, num_heads: int, num_kv_heads: int | None = None, *,
+    def __init__(self, dim: int, num_heads: int, num_kv_heads: int | None = None,
                  bias: bool = True, head_dim: int | None = None, attn_drop: float = 0.0,
-                 proj_drop: float = 0.0, qkv_init: str = "xavier", out_init: str = "xavier",
+                 proj_drop: float = 0.0, *, qkv_init: str = "xavier", out_init: str = "xavier",
                  rngs: nnx.Rngs):
         self.num_heads = num_heads
         self.num_kv_heads = num_kv_heads or num_heads
+        if num_heads % self.num_kv_heads:
+            raise ValueError(f"num_heads {num_heads} not a multiple of {self.num_kv_heads}")
         self.head_dim = head_dim or dim // num_heads
-        if self.num_heads % self.num_kv_heads:
-            raise ValueError(f"num_heads {num_heads} not a multiple of num_kv_heads {num_kv_heads}")
-        q_out, kv_out = self.num_heads * self.head_dim, self.num_kv_heads * self.head_dim
+        q_out, kv_out = num_heads * self.head_dim, self.num_kv_heads * self.head_dim
         zb = {"torch": "torch_zero_bias"}.get
         self.q_proj = linear(dim, q_out, bias=bias, init=zb(qkv_init, qkv_init), rngs=rngs)
         self.k_proj = linear(dim, kv_out, bias=bias, init=zb(qkv_init, qkv_init), rngs=rngs)
@@ -372,44 +368,42 @@ class Attention(nnx.Module):
     def __call__(self, x, kv=None, kv_valid=None, mask=None, key=None):
         k1, k2 = split_key(key, 2)
         kv = x if kv is None else kv
-        B, Lq, _ = x.shape
-        Lk = kv.shape[1]
-        q = self.q_proj(x).reshape(B, Lq, self.num_heads, self.head_dim)       # (B, Lq, H, Dh)
-        k = self.k_proj(kv).reshape(B, Lk, self.num_kv_heads, self.head_dim)   # (B, Lk, Hkv, Dh)
-        v = self.v_proj(kv).reshape(B, Lk, self.num_kv_heads, self.head_dim)
-        rep = self.num_heads // self.num_kv_heads
-        if rep > 1:
-            k = jnp.repeat(k, rep, axis=2)                                     # (B, Lk, H, Dh)
-            v = jnp.repeat(v, rep, axis=2)
-        acc = jnp.promote_types(q.dtype, jnp.float32)                       # float32 or wider
-        s = jnp.einsum("bqhd,bkhd->bhqk", q, k).astype(acc) * self.head_dim ** -0.5
+        out = self.attend(self.q_proj(x), self.k_proj(kv), self.v_proj(kv), kv_valid, mask, key=k1)
+        return dropout(self.out_proj(out), self.proj_drop, k2)
+
+    def attend(self, q, k, v, kv_valid=None, mask=None, key=None):
+        """The attention between projections: q (B, Lq, Hq*Dh), k, v (B, Lk, Hkv*Dh) ->
+        (B, Lq, Hq*Dh), the input of out_proj. kv_valid, mask as in __call__; key: the
+        attention dropout's."""
+        B, Lq, _ = q.shape
+        Lk = k.shape[1]
+        q = q.reshape(B, Lq, self.num_heads, self.head_dim)                    # (B, Lq, H, Dh)
+        k = k.reshape(B, Lk, self.num_kv_heads, self.head_dim)                 # (B, Lk, Hkv, Dh)
+        v = v.reshape(B, Lk, self.num_kv_heads, self.head_dim)
         allowed = jnp.ones((B, 1, Lq, Lk), bool)
         if kv_valid is not None:
             allowed = allowed & kv_valid[:, None, None, :]
         if mask is not None:
             mask = jnp.asarray(mask, bool)
             allowed = allowed & (mask[None, None] if mask.ndim == 2 else mask[:, None])
-        s = jnp.where(allowed, s, -jnp.inf)
-        smax = jnp.max(s, axis=-1, keepdims=True)
-        smax = jnp.where(jnp.isfinite(smax), smax, 0.0)
-        e = jnp.where(allowed, jnp.exp(s - smax), 0.0)
-        denom = jnp.sum(e, axis=-1, keepdims=True)
-        p = e / jnp.where(denom > 0, denom, 1.0)                               # (B, H, Lq, Lk)
-        p = dropout(p.astype(x.dtype), self.attn_drop, k1)
-        o = jnp.einsum("bhqk,bkhd->bqhd", p, v).reshape(B, Lq, -1)             # (B, Lq, H*Dh)
-        return dropout(self.out_proj(o), self.proj_drop, k2)
+        p = attention_probs(q, k, allowed)                                     # (B, H, Lq, Lk)
+        p = dropout(p.astype(q.dtype), self.attn_drop, key)
+        return attention_values(p, v).astype(q.dtype)                          # (B, Lq, H*Dh)
 
 
 class Block(nnx.Module):
-    """Pre-norm transformer block: x + dp(attn(norm1 x)), x + dp(mlp(norm2 x)). (B, L, D)."""
+    """Pre-norm transformer block: x + dp(attn(norm1 x)), then x + dp(mlp(norm2 x)). (B, L, D).
+    The q/k/v projections start xavier on their stacked (3D, D) matrix where upstream fuses
+    them (bias True: the agent encoder's qkv, nn.MultiheadAttention), else one by one."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float, *, bias: bool,
-                 eps: float, drop: float = 0.0, attn_drop: float = 0.0, drop_path: float = 0.0,
-                 proj_drop: float = 0.0, qkv_init: str = "xavier", rngs: nnx.Rngs):
-        self.norm1 = LayerNorm(dim, eps, rngs=rngs)
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, bias: bool = True,
+                 drop: float = 0.0, attn_drop: float = 0.0, drop_path: float = 0.0,
+                 ln_eps: float = 1e-5, proj_drop: float = 0.0, *, rngs: nnx.Rngs):
+        self.norm1 = LayerNorm(dim, ln_eps, rngs=rngs)
         self.attn = Attention(dim, num_heads, bias=bias, attn_drop=attn_drop,
-                              proj_drop=proj_drop, qkv_init=qkv_init, rngs=rngs)
-        self.norm2 = LayerNorm(dim, eps, rngs=rngs)
+                              proj_drop=proj_drop,
+                              qkv_init="xavier_fused3" if bias else "xavier", rngs=rngs)
+        self.norm2 = LayerNorm(dim, ln_eps, rngs=rngs)
         self.mlp = Mlp(dim, int(dim * mlp_ratio), dim, drop=drop, rngs=rngs)
         self.drop_path = drop_path
 

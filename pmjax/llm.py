@@ -69,27 +69,20 @@ class DecoderLayer(nnx.Module):
 
 
 class LLMStack(nnx.Module):
-    """The layers in `cfg.layers` order, then the unit-weight RMSNorm `norm`.
+    """layers[j] then the unit RMSNorm `norm` (scale fixed at ones), every array Frozen.
 
-    Arrays start at zero (unit norms); load real or random values with `load_llm_tensors`.
+    Arrays start at zero (unit norms); load real or random values with `load_tensors`.
     `compute_dtype` bfloat16 casts activations and weights for the layers; output is float32
     (float64 for float64 inputs and arrays, as `parity check --precision float64` runs it).
-    With llm.pack_tokens only the real tokens are computed (pmjax.packing.fast_llm; padded rows
-    come out zero).
+    Its fast drop-in, on packed real tokens (llm.pack_tokens), is pmjax.fast.llm.fast_llm.
     """
-
-    handles_pack_tokens = True  # llm.pack_tokens: the packed forward of pmjax.packing
 
     def __init__(self, cfg: LLMConfig, *, rngs: nnx.Rngs):
         self.layers = nnx.List([DecoderLayer(cfg, rngs=rngs) for _ in cfg.layers])
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_eps)
+        self.cfg = cfg
         self.compute_dtype = cfg.compute_dtype
-        self.pack_tokens = cfg.pack_tokens
         _freeze_all(self)
-        if cfg.pack_tokens:   # (out, in) copies of the kernels for the packed forward
-            from pmjax.packing import store_transposed
-
-            store_transposed(self)
         if cfg.compute_dtype == "bfloat16":
             emulated_bf16_warning(jax.default_backend())
 
@@ -97,20 +90,8 @@ class LLMStack(nnx.Module):
         """x (B, S, H), kv_valid (B, S) -> (B, S, H). n_query: only the outputs of the first
         n_query tokens are read (the agents, when the sub-scene's memory is not needed): the
         last layer computes those as queries, every token stays a key, rows >= n_query are 0."""
-        if self.pack_tokens:
-            from pmjax.packing import fast_llm
-
-            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps, n_query=n_query)
-        return self.padded(x, kv_valid, taps, n_query)
-
-    def padded(self, x, kv_valid=None, taps: dict | None = None, n_query: int | None = None):
-        """The layers on the padded (B, S) grid, whatever llm.pack_tokens says (the reference
-        the fast forward is tested against)."""
-        low, out = self, jnp.promote_types(x.dtype, jnp.float32)
-        if self.compute_dtype == "bfloat16":
-            graphdef, state = nnx.split(self)
-            low = nnx.merge(graphdef, jax.tree.map(lambda a: a.astype(jnp.bfloat16), state))
-            x = x.astype(jnp.bfloat16)
+        low, out = self.low_precision(), jnp.promote_types(x.dtype, jnp.float32)
+        x = x.astype(jnp.bfloat16) if self.compute_dtype == "bfloat16" else x
         S, last = x.shape[1], len(low.layers) - 1
         for j, layer in enumerate(low.layers):
             x = layer(x, kv_valid=kv_valid, n_query=n_query if j == last else None)
@@ -119,6 +100,17 @@ class LLMStack(nnx.Module):
         if n_query is not None:
             x = jnp.concatenate([x, jnp.zeros((x.shape[0], S - n_query, x.shape[2]), x.dtype)], 1)
         return low.norm(x.astype(out)).astype(out)
+
+    def low_precision(self) -> "LLMStack":
+        """The stack itself, or with compute_dtype bfloat16 a copy with bfloat16 arrays."""
+        if self.compute_dtype != "bfloat16":
+            return self
+        graphdef, state = nnx.split(self)
+        return nnx.merge(graphdef, jax.tree.map(lambda a: a.astype(jnp.bfloat16), state))
+
+    def load_tensors(self, tensors: dict, where: str = "llm_tensors") -> None:
+        """`load_llm_tensors(self, tensors, where=where)`."""
+        load_llm_tensors(self, tensors, where=where)
 
 
 def _freeze_all(module: nnx.Module) -> None:
@@ -139,13 +131,12 @@ def _leaf(layer: DecoderLayer, key: str):
     return lin, ("kernel" if kind == "weight" else "bias"), kind == "weight"
 
 
-def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMConfig,
+def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMConfig | None = None,
                      where: str = "llm_tensors") -> None:
     """Assigns the weights-file tensors (pmcore.llm_weights layout) to the Frozen arrays,
     transposing Linear weights (out, in) -> kernel (in, out). Every key checked exactly once.
-    With llm.pack_tokens the stack's (out, in) copies of the kernels for the packed forward are
-    recomputed from them (pmjax.packing.refresh_transposed)."""
-    want = expected_llm_shapes(cfg)
+    cfg: the stack's LLMConfig (default: its own)."""
+    want = expected_llm_shapes(cfg or stack.cfg)
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
     if missing or extra:
         raise LLMWeightsError(f"{where}: missing tensors {missing}; unexpected tensors {extra}")
@@ -160,6 +151,3 @@ def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMCo
         if tuple(var[...].shape) != value.shape:
             raise LLMWeightsError(f"{where}: {key} maps to shape {var[...].shape}, got {value.shape}")
         var[...] = value
-    from pmjax.packing import refresh_transposed
-
-    refresh_transposed(stack)   # the kernel copies of llm.pack_tokens, if the stack has them

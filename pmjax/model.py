@@ -20,19 +20,23 @@ from pmjax.agent_encoder import AgentEncoder
 from pmjax.decoder import DensePredictor, MultimodalDecoder, PredictionHead
 from pmjax.lane_encoder import LaneEncoder
 from pmjax.layers import Block, LayerNorm, Mlp, linear, normal_init, split_key
-from pmjax.llm import LLMStack, load_llm_tensors
-from pmjax.stream import InteractionModule, wrap_angle
+from pmjax.llm import LLMStack
+from pmjax.stream import InteractionModule
 
-__all__ = ["PanguMotion", "build_model", "Forecaster", "MEMORY_KEYS"]
+__all__ = ["PanguMotion", "build_model", "rotation", "Forecaster", "MEMORY_KEYS"]
 
 MEMORY_KEYS = ("x_encoder", "x_valid", "x_type_mask", "origin", "theta", "timestamp",
                "x_mode", "glo_y_hat")
 
 
-def _rotation(theta):
-    """R = [[cos, -sin], [sin, cos]] (B, 2, 2); local = (p - origin) @ R (row vectors)."""
+def rotation(theta):
+    """(B,) -> (B, 2, 2) R = [[cos, -sin], [sin, cos]]; local = (p - origin) @ R."""
     c, s = jnp.cos(theta), jnp.sin(theta)
     return jnp.stack([jnp.stack([c, -s], -1), jnp.stack([s, c], -1)], -2)
+
+
+def _wrap(a):
+    return jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi
 
 
 class PanguMotion(nnx.Module):
@@ -50,9 +54,8 @@ class PanguMotion(nnx.Module):
         self.scene_interact = InteractionModule(m, rngs=rngs) if m.scene_stream else None
         dpr = np.linspace(0.0, m.drop_path, m.encoder_depth)
         self.blocks = nnx.List([
-            Block(D, m.num_heads, m.mlp_ratio, bias=m.attention_bias, eps=m.ln_eps,
-                  drop=m.dropout, attn_drop=m.attn_dropout, drop_path=float(dpr[i]),
-                  qkv_init="xavier_fused3" if m.attention_bias else "xavier", rngs=rngs)
+            Block(D, m.num_heads, m.mlp_ratio, bias=m.attention_bias, drop=m.dropout,
+                  attn_drop=m.attn_dropout, drop_path=float(dpr[i]), ln_eps=m.ln_eps, rngs=rngs)
             for i in range(m.encoder_depth)])
         self.norm = LayerNorm(D, m.ln_eps, rngs=rngs)
         if llm.enabled:
@@ -74,6 +77,10 @@ class PanguMotion(nnx.Module):
         self.step_seconds = cfg.data.step_seconds
         self.lane_bn_rows = m.lane_bn_rows
         self.llm_identity = ""
+        if m.fast:
+            from pmjax import fast
+
+            fast.install(self, cfg)
 
     # ------------------------------------------------------------------ tokens
     def _tokens(self, f, train, key, taps):
@@ -88,8 +95,8 @@ class PanguMotion(nnx.Module):
         pts = pts - f["lane_centers"][:, :, None]
         lane_in = jnp.concatenate([pts, f["lane_valid"][..., None].astype(jnp.float32)], -1)
         counted = lane_bn_mask(f["lane_key_valid"], self.lane_bn_rows).reshape(B * M)  # (B*M,)
-        lanes = self.lane_embed(lane_in.reshape(B * M, P, -1), train=train,
-                                weight=counted).reshape(B, M, D)
+        lanes = self.lane_embed(lane_in.reshape(B * M, P, -1), weight=counted,
+                                train=train).reshape(B, M, D)
         if taps is not None:
             taps["hist_embed"], taps["lane_embed"] = a, lanes
         onehot = jax.nn.one_hot(f["x_type"], self.actor_type_embed.shape[0], dtype=a.dtype)
@@ -112,7 +119,7 @@ class PanguMotion(nnx.Module):
             return jnp.zeros((f["theta"].shape[0], 4), f["theta"].dtype)
         return jnp.concatenate([
             (f["timestamp"] - memory["timestamp"])[:, None],
-            wrap_angle(f["theta"] - memory["theta"])[:, None],
+            _wrap(f["theta"] - memory["theta"])[:, None],
             f["origin"] - memory["origin"]], -1)                                        # (B, 4)
 
     # ----------------------------------------------------------------- forward
@@ -175,7 +182,7 @@ class PanguMotion(nnx.Module):
         if t is not None:
             t["x_mode"], t["y_hat"], t["pi"], t["y_hat_others"] = x_mode, y_hat, pi, y_hat_others
 
-        rot = _rotation(f["theta"])                                                     # (B, 2, 2)
+        rot = rotation(f["theta"])                                                     # (B, 2, 2)
         if self.traj_interact is not None and memory is not None:
             x_mode, y_hat = self._trajectory_stream(f, memory, x_mode, y_hat, rot, mem_pose,
                                                     zero_pose, k_traj)
@@ -226,7 +233,7 @@ def build_model(cfg: Config, llm_tensors: dict | None = None, seed: int = 0) -> 
             llm_tensors, ident = resolve_llm_weights(cfg.llm, seed)
         else:
             ident = "tensors"
-        load_llm_tensors(model.llm, llm_tensors, cfg.llm)
+        model.llm.load_tensors(llm_tensors)
         model.llm_identity = ident
     return model
 
