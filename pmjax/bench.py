@@ -24,7 +24,7 @@ from pmcore.batching import pack_size
 from pmcore.contract import frame, model_arrays
 
 from .model import build_model
-from .packing import fast_llm, store_frozen
+from .fast.llm import fast_llm, store_frozen
 
 
 __all__ = ["run_bench", "matmul_gflops", "matmul_size", "llm_block_bench", "forward_fns",
@@ -114,8 +114,8 @@ def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
 
 
 def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
-    """Times the frozen block alone on a frame's token grid, three ways (each jitted): the
-    model's LLMStack, the fast forward on the padded grid, and packed. Each: {"ms_p50",
+    """Times the frozen block alone on a frame's token grid, two ways (each jitted): the
+    reference LLMStack on the padded grid ("model") and packed (pmjax.fast.llm). Each: {"ms_p50",
     "compile_s", "gflop" (executed, analytic), "gflops_per_s", "useful_gflops_per_s"}."""
     kv = jnp.asarray(np.concatenate([frame_arrays["x_key_valid"],
                                      frame_arrays["lane_key_valid"]], 1))
@@ -131,13 +131,12 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
         @jax.jit
         def f(state, x, kv):
             stack = nnx.merge(graphdef, state)
-            if kind == "model":  # LLMStack's own forward, whatever pack_tokens says
+            if kind == "model":  # the reference LLMStack forward, whatever pack_tokens says
                 return _plain_llm(stack, x, kv)
-            return fast_llm(stack, x, kv, pack_tokens=kind == "fast_packed")
+            return fast_llm(stack, x, kv)
         return f
 
     flops = {"model": pb.llm_flops(cfg.llm, B * S, B * S * S),
-             "fast_padded": pb.llm_flops(cfg.llm, B * S, B * S * S),
              "fast_packed": pb.llm_flops(cfg.llm, Tb, B * S * S)}  # attention on the grid
     out = {}
     for kind, fl in flops.items():
@@ -156,13 +155,16 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
 
 
 def _plain_llm(stack, x, kv):
-    return stack.padded(x, kv)
+    from .llm import LLMStack
+
+    return LLMStack.__call__(stack, x, kv)
 
 
 def _use_fast_llm(model, cfg) -> bool:
-    """Whether the model's LLMStack runs packing.fast_llm (llm.pack_tokens; pmjax.llm routes it)."""
-    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
-                getattr(model.llm, "handles_pack_tokens", False))
+    """Whether the model's LLMStack runs pmjax.fast.llm.fast_llm (model.fast, llm.pack_tokens)."""
+    from .fast.llm import PackedLLMStack
+
+    return bool(cfg.llm.enabled and isinstance(model.llm, PackedLLMStack))
 
 
 def compiled_shapes(jitted) -> int | None:

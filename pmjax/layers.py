@@ -15,7 +15,7 @@ import numpy as np
 from flax import nnx
 
 __all__ = [
-    "Frozen", "FrozenCopy", "split_key", "split_key_array", "keep_mask", "uniform_init",
+    "Frozen", "split_key", "split_key_array", "keep_mask", "uniform_init",
     "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear",
     "Conv1d", "layer_norm", "LayerNorm", "BatchNorm", "Mlp", "attention_probs",
     "attention_values", "Attention", "Block",
@@ -24,13 +24,6 @@ __all__ = [
 
 class Frozen(nnx.Variable):
     """An array that is part of the model but never trained (the LLM block)."""
-
-
-class FrozenCopy(Frozen):
-    """A Frozen array derived from another one of the model (pmjax.packing.store_transposed:
-    a frozen kernel stored transposed as well, for faster products). Not a weight of its own:
-    never saved (checkpoints leave out every Frozen), converted (parity.naming skips it) or
-    counted (pmjax.info); `refresh_transposed` recomputes it after the kernels are assigned."""
 
 
 def split_key(key, n: int) -> list:
@@ -218,7 +211,7 @@ class Conv1d(nnx.Conv):
                  padding: int = 0, bias: bool = True, *, rngs: nnx.Rngs):
         init = uniform_init(1.0 / math.sqrt(in_channels * kernel_size))
         super().__init__(in_channels, out_channels, (kernel_size,), (stride,),
-                         padding=[(padding, padding)], use_bias=bias, kernel_init=init,
+                         padding=((padding, padding),), use_bias=bias, kernel_init=init,
                          bias_init=init, rngs=rngs)
 
 

@@ -450,151 +450,10 @@ def test_torch_model_need_memory_false_same_heads(pack, layers):
     assert llm[:, N:].abs().max() == 0 and llm[:, :N].abs().max() > 0
 
 
-# ------------------------------------------------------------------ packed vs padded, jax
+# ------------------------------------------------------------------ need_memory, jax
+# (the packed block against the padded one: tests/test_fast_paths.py)
 @pytest.mark.slow  # XLA compiles
-def test_jax_packed_equals_padded():
-    import jax
-    import jax.numpy as jnp
-    from flax import nnx
-
-    from pmjax.llm import LLMStack, load_llm_tensors
-    from pmjax.packing import fast_llm, pack_sizes, store_frozen
-
-    cfg = _tiny()
-    stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
-    load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
-    kv = jnp.asarray(_valid(cfg))
-    x = jax.random.normal(jax.random.key(0), kv.shape + (cfg.llm.hidden_size,))
-    r = jax.random.normal(jax.random.key(1), x.shape) * kv[..., None]
-    graphdef, state = nnx.split(stack)
-
-    def run(kind, x):
-        s = nnx.merge(graphdef, state)
-        return s(x, kv_valid=kv) if kind == "ref" else fast_llm(s, x, kv, pack_tokens=True)
-
-    def value_and_grad(kind):           # output and d(sum(out * r))/dx in one compiled call
-        y, vjp = jax.vjp(lambda x: run(kind, x), x)
-        return y, vjp(r)[0]
-
-    (ref, g_ref), (packed, g_pack) = [jax.jit(value_and_grad, static_argnums=0)(k)
-                                      for k in ("ref", "pack")]
-    real = np.asarray(kv)
-    assert np.abs(np.asarray(ref - packed))[real].max() < 1e-5
-    assert np.abs(np.asarray(packed))[~real].max() == 0.0
-    assert np.abs(np.asarray(g_ref - g_pack))[real].max() < 1e-5
-    sizes = pack_sizes(int(np.prod(kv.shape)))
-    assert sizes[-1] == int(np.prod(kv.shape)) and list(sizes) == sorted(set(sizes))
-    # bfloat16 with the frozen matrices stored in bfloat16 once (padded grid: one compile)
-    stack.compute_dtype = "bfloat16"
-    assert store_frozen(stack, jnp.bfloat16) > 0
-    g16, s16 = nnx.split(stack)
-    y16 = jax.jit(lambda s, x: fast_llm(nnx.merge(g16, s), x, kv, pack_tokens=False))(s16, x)
-    d = np.asarray(y16 - ref)[real]
-    assert 0 < np.abs(d).max() < BF16_MAX_ABS
-    assert np.linalg.norm(d) / np.linalg.norm(np.asarray(ref)[real]) < BF16_REL
-
-
-@pytest.mark.slow  # XLA compiles
-def test_jax_packed_input_gradient_in_every_branch():
-    """pmjax.packing's own VJP (a second lax.switch over the hand-written `_packed_grad`):
-    the packed block's input gradient equals autodiff of the padded reference for every
-    packed size, the smallest up to T = B * S (no residual padding), full and with agent
-    queries only (n_query). One compiled program per variant; the branch is a run-time value.
-    The forward products run on the (out, in) kernel copies that llm.pack_tokens keeps
-    (`store_transposed`; test_jax_packed_equals_padded checks the path without them)."""
-    import jax
-    import jax.numpy as jnp
-    from flax import nnx
-
-    from pmjax.llm import LLMStack, load_llm_tensors
-    from pmjax.packing import fast_llm, pack_sizes, store_transposed
-
-    cfg = _tiny(layers=[0, 1])
-    stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
-    load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
-    assert store_transposed(stack) == 14
-    B, S, n = 3, 12, 4
-    graphdef, state = nnx.split(stack)
-    x = jax.random.normal(jax.random.key(0), (B, S, cfg.llm.hidden_size))
-    r = jax.random.normal(jax.random.key(1), x.shape)
-
-    def value_and_grad(kind, nq, x, kv, read):   # read: the output rows the loss reads
-        def run(x):
-            s = nnx.merge(graphdef, state)
-            return s.padded(x, kv) if kind == "ref" else fast_llm(s, x, kv, True, n_query=nq)
-        y, vjp = jax.vjp(run, x)
-        return y, vjp(r * read[..., None])[0]
-
-    f = jax.jit(value_and_grad, static_argnums=(0, 1))
-    sizes = pack_sizes(B * S)
-    assert len(sizes) > 2
-    rng = np.random.default_rng(0)
-    for count in [1, *sizes]:                 # count real tokens: branch = first size >= count
-        kv = np.zeros(B * S, bool)
-        kv[rng.choice(B * S, count, replace=False)] = True
-        kv = kv.reshape(B, S)
-        kv[:, 0] = True                       # every scene has a token (an agent)
-        for nq in (None, n):
-            read = kv if nq is None else kv & (np.arange(S) < n)
-            args = (x, jnp.asarray(kv), jnp.asarray(read, jnp.float32))
-            ref, g_ref = f("ref", None, *args)
-            y, g = f("pack", nq, *args)
-            assert np.abs(np.asarray(ref - y))[read].max() < 1e-5, (count, nq)
-            assert np.abs(np.asarray(g_ref - g))[kv].max() < 1e-5, (count, nq)
-            assert not np.asarray(g)[~kv].any(), (count, nq)         # padding: no gradient
-            assert np.abs(np.asarray(g))[kv].max() > 0.0, (count, nq)
-
-
-@pytest.mark.slow  # XLA compiles
-@pytest.mark.parametrize("layers", [[0], pytest.param([0, 1], marks=pytest.mark.heavy)])
-def test_jax_packed_and_padded_query_subset(layers):
-    """n_query (pmtorch's query_valid of the agents): the last layer computes the first
-    n_query tokens of each scene as queries, packed and padded; equal to the full forward on
-    those rows (values and input gradients), zero elsewhere, and the other tokens still act
-    as keys (their inputs get gradient)."""
-    import jax
-    import jax.numpy as jnp
-    from flax import nnx
-
-    from pmjax.llm import LLMStack, load_llm_tensors
-    from pmjax.packing import fast_llm
-
-    cfg = _tiny(layers=layers)
-    stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
-    load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
-    w = pb.wide_batch(cfg, 4)
-    n = w["x_key_valid"].shape[-1]
-    kv = jnp.asarray(_valid(cfg))
-    x = jax.random.normal(jax.random.key(0), kv.shape + (cfg.llm.hidden_size,))
-    wanted = np.zeros(kv.shape, bool)
-    wanted[:, :n] = True
-    wanted &= np.asarray(kv)
-    r = jax.random.normal(jax.random.key(1), x.shape) * wanted[..., None]
-    graphdef, state = nnx.split(stack)
-
-    def value_and_grad(kind):
-        def run(x):
-            s = nnx.merge(graphdef, state)
-            if kind == "ref":
-                return s.padded(x, kv)
-            return fast_llm(s, x, kv, pack_tokens=kind == "pack", n_query=n)
-        y, vjp = jax.vjp(run, x)
-        return y, vjp(r)[0]
-
-    f = jax.jit(value_and_grad, static_argnums=0)
-    (ref, g_ref), (pk, g_pk), (pd, g_pd) = [f(k) for k in ("ref", "pack", "pad")]
-    real = np.asarray(kv)
-    for sub, g_sub in ((pk, g_pk), (pd, g_pd)):
-        sub, g_sub = np.asarray(sub), np.asarray(g_sub)
-        assert np.abs(np.asarray(ref) - sub)[wanted].max() < 1e-5
-        assert np.abs(sub[:, n:]).max() == 0.0
-        assert np.abs(np.asarray(g_ref) - g_sub)[real].max() < 1e-5
-        assert np.abs(g_sub[real & ~wanted]).max() > 0        # lanes act as keys
-    assert np.abs(np.asarray(pk)[~wanted]).max() == 0.0       # packed: padded agents zero too
-
-
-@pytest.mark.slow  # XLA compiles
-# packed: eager and slow (14 s); the packed n_query path is test_jax_packed_and_padded_query_subset's
+# packed: eager and slow (14 s); the packed n_query path is test_fast_paths.py's
 @pytest.mark.parametrize("pack", [pytest.param(True, marks=pytest.mark.heavy), False])
 def test_jax_model_need_memory_false_same_heads(pack):
     """The pmjax twin of test_torch_model_need_memory_false_same_heads: need_memory=False
@@ -623,7 +482,7 @@ def test_jax_model_need_memory_false_same_heads(pack):
 def test_jax_clip_loss_trim_last_same_losses():
     """clip_loss's trim_last (the last frame with need_memory=False, as pmtorch's clip_loss)
     gives the frame losses of the untrimmed clip (eager, tiny preset, dropout off; the
-    gradients through the trimmed layer are test_jax_packed_and_padded_query_subset's, and
+    gradients through the trimmed layer are tests/test_fast_paths.py's, and
     the parity check's training part compares the trimmed clip's gradients with pmtorch's)."""
     from pmjax.loss import clip_loss
     from pmjax.model import build_model

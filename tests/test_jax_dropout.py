@@ -19,15 +19,15 @@ def _sigmas(count, n, prob):
 @pytest.mark.parametrize("p", [0.1, 0.2, 0.5])
 def test_keep_rate_and_independence(impl, p):
     k1, k2 = jax.random.split(jax.random.key(3, impl=impl))
-    a = np.asarray(keep_mask(k1, (N,), p))
-    b = np.asarray(keep_mask(k2, (N,), p))
+    a = np.asarray(keep_mask((N,), p, k1))
+    b = np.asarray(keep_mask((N,), p, k2))
     q = 1.0 - p
     assert _sigmas(a.sum(), N, q) < 5, a.mean()
     # neighbouring entries and two split keys: joint keep rate (1 - p)^2
     assert _sigmas((a[1:] & a[:-1]).sum(), N - 1, q * q) < 6
     assert _sigmas((a & b).sum(), N, q * q) < 6
     # same key, same mask; a 2-D shape is the flat mask reshaped
-    np.testing.assert_array_equal(a.reshape(1024, 1024), keep_mask(k1, (1024, 1024), p))
+    np.testing.assert_array_equal(a.reshape(1024, 1024), keep_mask((1024, 1024), p, k1))
     # stride correlations (rows of a (B, S, D) tensor): entries D apart
     for d in (2, 32, 128):
         assert _sigmas((a[d:] & a[:-d]).sum(), N - d, q * q) < 6, d
@@ -35,10 +35,10 @@ def test_keep_rate_and_independence(impl, p):
 
 def test_raw_uint32_key_and_edge_rates():
     raw = jnp.asarray([0, 7], jnp.uint32)
-    m = keep_mask(raw, (4096,), 0.25)
+    m = keep_mask((4096,), 0.25, raw)
     assert 0.70 < float(m.mean()) < 0.80
-    assert bool(keep_mask(raw, (4096,), 0.0).all())
-    assert not bool(keep_mask(raw, (4096,), 1.0).any())
+    assert bool(keep_mask((4096,), 0.0, raw).all())
+    assert not bool(keep_mask((4096,), 1.0, raw).any())
 
 
 def test_dropout_scale_and_gradient():
@@ -48,7 +48,7 @@ def test_dropout_scale_and_gradient():
     vals = set(np.unique(np.asarray(y)).round(5).tolist())
     assert vals <= {0.0, round(3.0 / 0.8, 5)}
     assert abs(float(y.mean()) - 3.0) < 0.05
-    keep = np.asarray(keep_mask(key, x.shape, 0.2))
+    keep = np.asarray(keep_mask(x.shape, 0.2, key))
     np.testing.assert_array_equal(np.asarray(y) != 0, keep)
     g = jax.grad(lambda x: dropout(x, 0.2, key).sum())(x)
     np.testing.assert_allclose(np.asarray(g), keep / 0.8, rtol=1e-6)
@@ -80,12 +80,12 @@ def test_split_key_children_are_independent(impl):
     assert rows.shape == (3, 2) and len({tuple(r) for r in np.asarray(rows).tolist()}) == 3
     keys = kids + grand + [rows[0], rows[1]] + split_key(rows[2], 2) + [parent]
     p, q = 0.2, 0.8
-    masks = [np.asarray(keep_mask(k, (N,), p)) for k in keys]
-    np.testing.assert_array_equal(masks[2], np.asarray(keep_mask(split_key(parent, 4)[2], (N,), p)))
+    masks = [np.asarray(keep_mask((N,), p, k)) for k in keys]
+    np.testing.assert_array_equal(masks[2], np.asarray(keep_mask((N,), p, split_key(parent, 4)[2])))
     for i, a in enumerate(masks):
         assert _sigmas(a.sum(), N, q) < 5
         for b in masks[i + 1:]:
             assert _sigmas((a & b).sum(), N, q * q) < 6
-    f = lambda k: (keep_mask(split_key(split_key(k, 3)[1], 2)[0], (8,), p), split_key_array(k, 4))
+    f = lambda k: (keep_mask((8,), p, split_key(split_key(k, 3)[1], 2)[0]), split_key_array(k, 4))
     assert "while" not in jax.jit(f).lower(parent).as_text()
     assert split_key(None, 3) == [None, None, None] and split_key_array(None, 2) is None

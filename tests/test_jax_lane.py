@@ -1,5 +1,4 @@
-"""pmjax.lane_encoder.LaneEncoder (channel-major inside) against a transcription of upstream's
-point-major PointNet (UPSTREAM_SPEC B.3): second_conv on concat([broadcast(max_P h), h]),
+"""pmjax.lane_encoder.LaneEncoder against a transcription of upstream's PointNet (UPSTREAM_SPEC B.3): second_conv on concat([broadcast(max_P h), h]),
 BatchNorm batch statistics in training, running statistics in eval."""
 
 import jax
@@ -49,9 +48,9 @@ def test_lane_encoder_matches_concat_reference(train):
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-4)
 
 
-def test_channel_major_gradients_and_running_stats_match_point_major():
-    """The channel-major encoder (item 22) gives the point-major formulation's parameter
-    gradients, and its BatchNorm running statistics follow torch's update rule."""
+def test_gradients_and_running_stats_match_concat_reference():
+    """The encoder's parameter gradients are the concat formulation's, and its BatchNorm
+    running statistics follow torch's update rule."""
     cfg = load_config("tiny")
     rng = np.random.default_rng(1)
     x = jnp.asarray(rng.normal(size=(10, 20, cfg.model.lane_in_chans)).astype(np.float32))
@@ -82,18 +81,18 @@ def test_channel_major_gradients_and_running_stats_match_point_major():
 
 
 def test_batchnorm_channel_axis_first_equals_last():
-    """BatchNorm(axis=0) on (C, ...) is BatchNorm on the transposed (..., C): outputs in training
-    and eval, and running statistics."""
+    """BatchNorm.over_axis(axis=0) on (C, ...) is BatchNorm on the transposed (..., C):
+    outputs in training and eval, and running statistics."""
     x = jnp.asarray(np.random.default_rng(2).normal(size=(6, 40)).astype(np.float32))
     outs, stats = [], []
     for axis, inp, back in ((0, x, lambda y: y), (-1, x.T, lambda y: y.T)):
-        bn = BatchNorm(6, 0.1, 1e-5)
+        bn = BatchNorm(6, eps=1e-5, momentum=0.1)
         bn.scale[...] = jnp.linspace(0.5, 1.5, 6)
         bn.bias[...] = jnp.linspace(-1.0, 1.0, 6)
-        y = back(bn(inp, train=True, axis=axis))
+        y = back(bn.over_axis(inp, axis, train=True))
         outs.append(y)
         stats.append((np.asarray(bn.mean[...]), np.asarray(bn.var[...])))
-        outs.append(back(bn(inp, train=False, axis=axis)))
+        outs.append(back(bn.over_axis(inp, axis, train=False)))
     np.testing.assert_allclose(outs[0], outs[2], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(outs[1], outs[3], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(stats[0][0], stats[1][0], rtol=1e-6, atol=1e-7)
