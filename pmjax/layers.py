@@ -101,7 +101,9 @@ def keep_mask(shape, p: float, key):
     XLA:CPU (whose rng_bit_generator expands to slow serial code: it was a third of a
     RealMotion train step) and it fuses into its consumer; not a cryptographic stream, but
     the masks of different keys and of neighbouring entries are independent to the
-    statistics dropout needs (tests/test_jax_dropout.py).
+    statistics dropout needs (tests/test_jax_dropout.py). This generator defines which units
+    drop in every pmjax run (the README main job's metrics depend on it), so it is the
+    reference's, not a fast path.
     """
     a, b = _key_words(key)
     n = math.prod(shape)
@@ -181,7 +183,8 @@ _uniform = uniform_init
 def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
            rngs: nnx.Rngs) -> nnx.Linear:
     """An nnx.Linear (kernel (in, out), bias) with an upstream initialisation (UPSTREAM_SPEC
-    B.9, C.4), drawn when it is built (see docs/ARCHITECTURE.md, "Initialisation").
+    B.9, C.4), drawn when it is built (pmtorch: a post-pass, pmtorch/init.py; docs/ARCHITECTURE.md,
+    twin-specific files).
 
     init: "xavier" (xavier-uniform kernel, zero bias), "xavier_fused3" (xavier on a fused
     (3*d_out, d_in) qkv matrix, zero bias), "torch" (torch default: kernel and bias

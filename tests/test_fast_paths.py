@@ -161,7 +161,8 @@ def test_jax_packed_llm_every_branch():
             assert not np.asarray(y)[~read].any(), (count, nq)      # padded rows: zero
             assert np.abs(np.asarray(g_ref - g))[kv].max() < 1e-5, (count, nq)
             assert not np.asarray(g)[~kv].any(), (count, nq)         # padding: no gradient
-            assert np.abs(np.asarray(g))[kv & ~read].max() > 0.0, (count, nq)  # keys too
+            if (kv & ~read).any():                                   # keys only: gradient
+                assert np.abs(np.asarray(g))[kv & ~read].max() > 0.0, (count, nq)
     taps_ref, taps_fast = {}, {}
     ref = stack(x, jnp.asarray(kv), taps_ref)
     y = fast_llm(stack, x, jnp.asarray(kv), taps_fast)
