@@ -9,7 +9,15 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from pmjax.layers import Attention, LayerNorm, Mlp, drop_path, layer_norm, linear, split_key
+from pmjax.layers import (
+    Attention,
+    LayerNorm,
+    Mlp,
+    drop_path,
+    layer_norm,
+    linear,
+    split_key,
+)
 
 __all__ = ["pose_encoding", "MLN", "InterBlock", "InteractionModule"]
 

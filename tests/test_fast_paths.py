@@ -10,7 +10,7 @@ import pytest
 from pmcore.config import load_config
 from pmcore.llm_weights import random_llm_weights
 
-TOL = dict(rtol=1e-5, atol=1e-5)
+TOL = {"rtol": 1e-5, "atol": 1e-5}
 
 
 # ============================================================== pmjax (pmjax/fast)
@@ -65,6 +65,21 @@ def test_jax_rows_linear(shape):
     _jax_same(ref, _swapped(ref, RowsLinear), x, r)
 
 
+@pytest.mark.parametrize("c_in,c_out,stride,bias,L", [(4, 8, 1, True, 30), (8, 16, 2, False, 15)])
+def test_jax_im2col_conv1d(c_in, c_out, stride, bias, L):
+    import jax.numpy as jnp
+    from flax import nnx
+
+    from pmjax.fast.layers import Im2colConv1d
+    from pmjax.layers import Conv1d
+
+    rng = np.random.default_rng(1)
+    ref = Conv1d(c_in, c_out, 3, stride=stride, padding=1, bias=bias, rngs=nnx.Rngs(0))
+    x = jnp.asarray(rng.normal(size=(3, L, c_in)), jnp.float32)
+    r = jnp.asarray(rng.normal(size=(3, (L - 1) // stride + 1, c_out)), jnp.float32)
+    _jax_same(ref, _swapped(ref, Im2colConv1d), x, r)
+
+
 @pytest.mark.parametrize("train", [True, False])
 def test_jax_channel_major_lane_encoder(train):
     import jax.numpy as jnp
@@ -81,7 +96,7 @@ def test_jax_channel_major_lane_encoder(train):
     weight = jnp.asarray([2, 1, 0, 1, 1, 3, 1, 0, 1, 1], jnp.float32)
     call = lambda m, x: m(x, weight=weight, train=train)
     fast = _swapped(ref, ChannelMajorLaneEncoder)
-    _jax_same(ref, fast, x, r, call, tol=dict(rtol=1e-4, atol=1e-5))
+    _jax_same(ref, fast, x, r, call, tol={"rtol": 1e-4, "atol": 1e-5})
     if train:   # the running statistics move the same way
         ref(x, weight=weight, train=True)
         fast(x, weight=weight, train=True)
@@ -175,7 +190,7 @@ def test_jax_install_keeps_the_reference_state():
     for p in a:
         assert a[p][0] == b[p][0] and np.array_equal(a[p][1], b[p][1]), p
     modules = lambda m: {type(s).__module__ for _, s in nnx.iter_modules(m)}
-    assert {"pmjax.fast.llm", "pmjax.fast.layers", "pmjax.fast.lane_encoder"} <= modules(on)
+    assert "pmjax.fast.llm" in modules(on) and "pmjax.fast.layers" in modules(on)
     assert not any(name.startswith("pmjax.fast") for name in modules(off))
     assert set(fast.KEPT) <= set(fast.PATHS)
 

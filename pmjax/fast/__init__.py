@@ -5,16 +5,16 @@ each with the same leaves and the same values to float32 rounding (tests/test_fa
 and so checkpoints and parity.naming, stay the reference's). PanguMotion calls it when built
 with model.fast (the default); model.fast = false runs the reference tree alone.
 
-Each is kept for a measured speed-up (AMD EPYC Zen 3, 2 vCPU, shared; docs/PERFORMANCE.md):
-- "llm" (pmjax.fast.llm, with llm.pack_tokens): the frozen block on the packed real tokens,
-  1.4x the train step on batches with much padding (llm.pack_tokens' doc).
+Each is kept for a measured speed-up (AMD EPYC Zen 3, 2 vCPU; docs/PERFORMANCE.md items):
+- "llm" (pmjax.fast.llm, with llm.pack_tokens): the frozen block on the packed real tokens
+  (llm.pack_tokens' doc: 1.4x the train step on batches with much padding).
 - "lane_channel_major" (pmjax.fast.lane_encoder): train step -12 % RealMotion, -10 %
   PanguMotion (item 22); the encoder's forward + backward at the demo batch 1.06x.
 - "rows_linear" (pmjax.fast.layers): train step -8 % RealMotion (item 23); forward + backward
   at the demo batch 1.16x for an encoder block, 1.23x for the agent encoder.
-Not kept: the im2col Conv1d (one product of the stacked shifted slices instead of
-lax.conv_general_dilated): the agent encoder's forward + backward at the demo batch 1.06x
-(151 -> 142 ms), under 1 % of the train step.
+- "im2col_conv" (pmjax.fast.layers): RealMotion train step 2.94 -> 2.58 s (item 10; the agent
+  encoder of RealMotion and PanguMotion alike); at the demo's narrow encoder its forward +
+  backward is 1.06x.
 """
 
 from __future__ import annotations
@@ -23,21 +23,24 @@ from flax import nnx
 
 __all__ = ["PATHS", "KEPT", "install"]
 
-PATHS = ("rows_linear", "lane_channel_major", "llm")
-KEPT = PATHS
+PATHS = ("rows_linear", "im2col_conv", "lane_channel_major", "llm")
+KEPT = ("rows_linear", "im2col_conv", "lane_channel_major", "llm")
 
 
 def _swaps(cfg, paths):
     from pmjax.lane_encoder import LaneEncoder
+    from pmjax.layers import Conv1d
     from pmjax.llm import LLMStack
 
     from .lane_encoder import ChannelMajorLaneEncoder
-    from .layers import RowsLinear
+    from .layers import Im2colConv1d, RowsLinear
     from .llm import PackedLLMStack
 
     out = {}
     if "rows_linear" in paths:
         out[nnx.Linear] = RowsLinear
+    if "im2col_conv" in paths:
+        out[Conv1d] = Im2colConv1d
     if "lane_channel_major" in paths:
         out[LaneEncoder] = ChannelMajorLaneEncoder
     if "llm" in paths and cfg.llm.pack_tokens:
