@@ -153,11 +153,14 @@ def _kind_of(var) -> str:
 
 
 def _jax_leaves(jax_model) -> dict[tuple, object]:
-    """The pmjax model's state leaves that have a pmtorch counterpart (not its RNG state)."""
+    """The pmjax model's state leaves that have a pmtorch counterpart (not its RNG state, not
+    the FrozenCopy arrays pmjax.fast derives from its kernels)."""
     from flax import nnx
 
+    from pmjax.layers import FrozenCopy
+
     return {tuple(p): v for p, v in nnx.to_flat_state(nnx.state(jax_model))
-            if not isinstance(v, nnx.RngState)}
+            if not isinstance(v, (nnx.RngState, FrozenCopy))}
 
 
 def _check_sets(src: set, want: set, what_src: str, what_want: str) -> None:
@@ -198,6 +201,9 @@ def torch_to_jax(torch_model, jax_model, state_dict: dict | None = None) -> dict
                               f"{tuple(cur.shape)} {cur.dtype}, got {val.shape} {val.dtype}")
         var.set_value(jnp.asarray(val))  # float32 / int: exact
     nnx.update(jax_model, state)
+    from pmjax.fast import refresh
+
+    refresh(jax_model)   # the fast paths' copies derived from the kernels
     return torch_only
 
 

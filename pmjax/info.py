@@ -6,7 +6,7 @@ import math
 
 from flax import nnx
 
-from pmjax.layers import Frozen
+from pmjax.layers import Frozen, FrozenCopy
 
 __all__ = ["param_counts"]
 
@@ -17,6 +17,8 @@ def param_counts(model: nnx.Module) -> dict:
     trainable = frozen = 0
     modules: dict[str, int] = {}
     for path, var in nnx.to_flat_state(nnx.state(model, nnx.Any(nnx.Param, Frozen))):
+        if isinstance(var, FrozenCopy):   # a copy of a kernel counted already
+            continue
         n = math.prod(var.get_value().shape)
         if isinstance(var, Frozen):
             frozen += n

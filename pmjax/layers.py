@@ -15,7 +15,7 @@ import numpy as np
 from flax import nnx
 
 __all__ = [
-    "Frozen", "split_key", "split_key_array", "keep_mask", "uniform_init",
+    "Frozen", "FrozenCopy", "split_key", "split_key_array", "keep_mask", "uniform_init",
     "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear",
     "Conv1d", "layer_norm", "LayerNorm", "BatchNorm", "Mlp", "attention_probs",
     "attention_values", "Attention", "Block",
@@ -24,6 +24,13 @@ __all__ = [
 
 class Frozen(nnx.Variable):
     """An array that is part of the model but never trained (the LLM block)."""
+
+
+class FrozenCopy(Frozen):
+    """A Frozen array derived from another one of the model (pmjax.fast.llm.TransposedLinear's
+    kernel stored transposed). Not a weight of its own: never saved (checkpoints leave out
+    every Frozen), converted (parity.naming skips it) or counted (pmjax.info);
+    `pmjax.fast.refresh` recomputes it after the kernels are assigned."""
 
 
 def split_key(key, n: int) -> list:

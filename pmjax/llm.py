@@ -135,7 +135,8 @@ def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMCo
                      where: str = "llm_tensors") -> None:
     """Assigns the weights-file tensors (pmcore.llm_weights layout) to the Frozen arrays,
     transposing Linear weights (out, in) -> kernel (in, out). Every key checked exactly once.
-    cfg: the stack's LLMConfig (default: its own)."""
+    cfg: the stack's LLMConfig (default: its own). The fast paths' copies of the kernels follow
+    (pmjax.fast.refresh)."""
     want = expected_llm_shapes(cfg or stack.cfg)
     missing, extra = sorted(set(want) - set(tensors)), sorted(set(tensors) - set(want))
     if missing or extra:
@@ -151,3 +152,6 @@ def load_llm_tensors(stack: LLMStack, tensors: dict[str, np.ndarray], cfg: LLMCo
         if tuple(var[...].shape) != value.shape:
             raise LLMWeightsError(f"{where}: {key} maps to shape {var[...].shape}, got {value.shape}")
         var[...] = value
+    from pmjax.fast import refresh
+
+    refresh(stack)   # the fast paths' copies derived from the kernels, where there are any

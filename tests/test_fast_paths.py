@@ -118,8 +118,20 @@ def _jax_stack(layers=(0,)):
     return stack
 
 
+def _jax_packed(stack):
+    """A copy of `stack` with the "llm" fast path installed (PackedLLMStack, TransposedLinear)."""
+    import copy
+    import types
+
+    from pmjax import fast
+
+    cfg = types.SimpleNamespace(llm=dataclasses.replace(stack.cfg, pack_tokens=True))
+    return fast.install(copy.deepcopy(stack), cfg, ("llm",))
+
+
 def test_jax_packed_llm_every_branch():
-    """pmjax.fast.llm.fast_llm against LLMStack: values and input gradients for a token count in
+    """pmjax.fast.llm (PackedLLMStack on TransposedLinears) against LLMStack: values and input
+    gradients for a token count in
     every packed size (the first size up to T = B * S), full and with agent queries only
     (n_query); padding gets no gradient; the taps (parity check) are the reference's."""
     import jax
@@ -131,15 +143,16 @@ def test_jax_packed_llm_every_branch():
     from pmjax.llm import LLMStack
 
     stack = _jax_stack((0, 1))
+    packed = _jax_packed(stack)
     B, S, n = 3, 12, 4
-    graphdef, state = nnx.split(stack)
+    graphs = {"ref": nnx.split(stack), "pack": nnx.split(packed)}
     x = jax.random.normal(jax.random.key(0), (B, S, stack.cfg.hidden_size))
     r = jax.random.normal(jax.random.key(1), x.shape)
 
     def value_and_grad(kind, nq, x, kv, read):   # read: the output rows the loss reads
         def run(x):
-            s = nnx.merge(graphdef, state)
-            return LLMStack.__call__(s, x, kv, None, nq) if kind == "ref" else fast_llm(s, x, kv, None, nq)
+            s = nnx.merge(*graphs[kind])
+            return LLMStack.__call__(s, x, kv, None, nq) if kind == "ref" else s(x, kv, None, nq)
         y, vjp = jax.vjp(run, x)
         return y, vjp(r * read[..., None])[0]
 
@@ -165,7 +178,7 @@ def test_jax_packed_llm_every_branch():
                 assert np.abs(np.asarray(g))[kv & ~read].max() > 0.0, (count, nq)
     taps_ref, taps_fast = {}, {}
     ref = stack(x, jnp.asarray(kv), taps_ref)
-    y = fast_llm(stack, x, jnp.asarray(kv), taps_fast)
+    y = fast_llm(packed, x, jnp.asarray(kv), taps_fast)
     assert set(taps_ref) == set(taps_fast) == {"llm.layers.0", "llm.layers.1"}
     for k in taps_ref:
         np.testing.assert_allclose(np.asarray(taps_fast[k])[kv], np.asarray(taps_ref[k])[kv], **TOL)
@@ -173,8 +186,10 @@ def test_jax_packed_llm_every_branch():
 
 
 def test_jax_install_keeps_the_reference_state():
-    """model.fast swaps module classes only: the state (paths, kinds, values) of a built model
-    is the reference tree's, and model.fast = false leaves every module a reference one."""
+    """model.fast swaps module classes, and keeps the packed block's kernels transposed as well
+    (FrozenCopy, recomputed when the kernels are loaded): the rest of the state (paths, kinds,
+    values) of a built model is the reference tree's, and model.fast = false leaves every
+    module a reference one."""
     from flax import nnx
 
     from pmjax import fast
@@ -186,6 +201,11 @@ def test_jax_install_keeps_the_reference_state():
     flat = lambda m: {p: (type(v).__name__, np.asarray(v.get_value()))
                       for p, v in nnx.to_flat_state(nnx.state(m))}
     a, b = flat(on), flat(off)
+    copies = {p for p, (kind, _) in a.items() if kind == "FrozenCopy"}   # kernel_t (out, in)
+    assert len(copies) == 7 * len(on.llm.layers)
+    for p in copies:
+        np.testing.assert_array_equal(a[p][1], a[p[:-1] + ("kernel",)][1].T)
+    a = {p: v for p, v in a.items() if p not in copies}
     assert set(a) == set(b)
     for p in a:
         assert a[p][0] == b[p][0] and np.array_equal(a[p][1], b[p][1]), p
@@ -211,9 +231,12 @@ def test_jax_packed_llm_bfloat16():
     x = jax.random.normal(jax.random.key(0), kv.shape + (stack.cfg.hidden_size,))
     y32 = np.asarray(stack(x, kv))
     stack.compute_dtype = "bfloat16"
+    packed = _jax_packed(stack)
     assert store_frozen(stack, jnp.bfloat16) == 7
+    assert store_frozen(packed, jnp.bfloat16) == 14           # and the kernel_t copies
     g, s = nnx.split(stack)
     ref = np.asarray(jax.jit(lambda s: LLMStack.__call__(nnx.merge(g, s), x, kv))(s))
+    g, s = nnx.split(packed)
     y = np.asarray(jax.jit(lambda s: fast_llm(nnx.merge(g, s), x, kv))(s))
     real = np.asarray(kv)
     assert np.abs(y - ref)[real].max() < 0.05

@@ -118,7 +118,9 @@ def test_torch_jax_torch_bit_exact(preset):
     arrays = _jax_arrays(j)
     assert set(only) == {k for k in t1.state_dict() if k.endswith("num_batches_tracked")}
     counts = _assert_counts_equal(t1, j)
-    assert counts["frozen"] == sum(v.size for k, (kind, v) in arrays.items() if k[0] == "llm")
+    # the packed block's (out, in) kernel copies (FrozenCopy) are derived, not parameters
+    assert counts["frozen"] == (sum(v.size for k, (kind, v) in arrays.items()
+                                    if k[0] == "llm" and kind != "FrozenCopy"))
     # hand-checked entries of the table: each transform, a BatchNorm statistic, a bare parameter
     w = t1.pos_embed.fc1.weight.detach().numpy()                              # (O, I)
     np.testing.assert_array_equal(arrays[("pos_embed", "fc1", "kernel")][1], w.T)

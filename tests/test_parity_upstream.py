@@ -194,8 +194,10 @@ def test_cli_convert_upstream_to_pmjax_checkpoint(tmp_path, capsys):
     trainer = Trainer(build_model(cfg, seed=9), cfg, steps_per_epoch=1)  # block from wfile
     ck.restore(trainer)
     ck.close()
+    from pmjax.layers import FrozenCopy   # the packed block's derived (out, in) kernel copies
+
     got = {tuple(p): np.asarray(v.get_value()) for p, v in nnx.to_flat_state(nnx.state(trainer.model))
-           if not isinstance(v, nnx.RngState)}
+           if not isinstance(v, (nnx.RngState, FrozenCopy))}
 
     def up(key):
         return sd[key].numpy()

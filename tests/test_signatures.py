@@ -25,7 +25,7 @@ JAX_INIT = {"init", "qkv_init", "out_init"}
 TORCH_EXTRA = {"training", "device"}
 # names public in one twin only, each with its reason
 JAX_ONLY = {
-    "layers": {"Frozen",                            # an nnx variable kind (pmtorch: requires_grad)
+    "layers": {"Frozen", "FrozenCopy",              # nnx variable kinds (pmtorch: requires_grad)
                "split_key", "split_key_array",      # explicit RNG keys
                "uniform_init", "normal_init", "const_init", "xavier_init", "linear",  # JAX_INIT
                "gelu", "layer_norm", "LayerNorm", "Conv1d",   # torch.nn / F built-ins

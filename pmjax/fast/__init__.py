@@ -7,7 +7,8 @@ with model.fast (the default); model.fast = false runs the reference tree alone.
 
 Each is kept for a measured speed-up (AMD EPYC Zen 3, 2 vCPU; docs/PERFORMANCE.md items):
 - "llm" (pmjax.fast.llm, with llm.pack_tokens): the frozen block on the packed real tokens
-  (llm.pack_tokens' doc: 1.4x the train step on batches with much padding).
+  (llm.pack_tokens' doc: 1.4x the train step on batches with much padding), its frozen
+  linears on transposed kernel copies (PanguMotion stream step -10 %, item 21).
 - "lane_channel_major" (pmjax.fast.lane_encoder): train step -12 % RealMotion, -10 %
   PanguMotion (item 22); the encoder's forward + backward at the demo batch 1.06x.
 - "rows_linear" (pmjax.fast.layers): train step -8 % RealMotion (item 23); forward + backward
@@ -21,7 +22,7 @@ from __future__ import annotations
 
 from flax import nnx
 
-__all__ = ["PATHS", "KEPT", "install"]
+__all__ = ["PATHS", "KEPT", "install", "refresh"]
 
 PATHS = ("rows_linear", "im2col_conv", "lane_channel_major", "llm")
 KEPT = ("rows_linear", "im2col_conv", "lane_channel_major", "llm")
@@ -51,9 +52,30 @@ def _swaps(cfg, paths):
 def install(model: nnx.Module, cfg, paths=KEPT) -> nnx.Module:
     """Swaps the fast implementations `paths` (default: the kept ones) into `model` in place;
     returns it."""
+    from .llm import PackedLLMStack, TransposedLinear
+
     swaps = _swaps(cfg, paths)
     for _, sub in nnx.iter_modules(model):
         new = swaps.get(type(sub))
         if new is not None:
             sub.__class__ = new
+    for _, sub in nnx.iter_modules(model):
+        if isinstance(sub, PackedLLMStack):           # its frozen linears read kernel_t
+            for _, lin in nnx.iter_modules(sub):
+                if isinstance(lin, nnx.Linear):
+                    lin.__class__ = TransposedLinear
+    refresh(model)
     return model
+
+
+def refresh(module: nnx.Module) -> int:
+    """Recomputes the arrays the fast paths derive from the weights under `module` (the
+    TransposedLinears' kernel_t) after the weights were assigned; returns how many."""
+    from .llm import TransposedLinear
+
+    n = 0
+    for _, sub in nnx.iter_modules(module):
+        if isinstance(sub, TransposedLinear):
+            sub.refresh()
+            n += 1
+    return n

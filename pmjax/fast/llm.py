@@ -11,6 +11,13 @@ a (B, S) grid compiles once, and only the chosen branch runs. Padded positions o
 are zero. n_query: the last layer computes only the first n_query tokens of each scene as
 queries (the agents, when a sub-scene's memory is not needed); every real token stays a key.
 
+The frozen linears are `TransposedLinear`s: each kernel (in, out) also kept as `kernel_t`
+(out, in), a FrozenCopy, so that a product x (T, in) . kernel_t contracts the minor axis of
+both operands; XLA:CPU's dots run 1.5-1.7x faster that way at the 27-32 rows of a batch-1
+clip's last frame, 1.15-1.2x at its ~90 (the PanguMotion stream step -10 %,
+docs/PERFORMANCE.md item 21). One more copy of the block in memory; `pmjax.fast.refresh`
+recomputes the copies whenever the kernels are assigned.
+
 Shape letters: B batch, S tokens per scene, T packed rows, H hidden.
 """
 
@@ -21,9 +28,10 @@ import jax.numpy as jnp
 from flax import nnx
 
 from pmcore.batching import pack_sizes
+from pmjax.layers import FrozenCopy
 from pmjax.llm import LLMStack
 
-__all__ = ["fast_llm", "PackedLLMStack", "store_frozen"]
+__all__ = ["fast_llm", "PackedLLMStack", "TransposedLinear", "store_frozen"]
 
 
 def _plan(kv_valid):
@@ -116,6 +124,17 @@ class PackedLLMStack(LLMStack):
 
     def __call__(self, x, kv_valid=None, taps: dict | None = None, n_query: int | None = None):
         return fast_llm(self, x, kv_valid, taps, n_query)
+
+
+class TransposedLinear(nnx.Linear):
+    """A frozen nnx.Linear whose product reads `kernel_t` (out, in), its kernel transposed."""
+
+    def __call__(self, inputs, out_sharding=None):
+        y = jnp.einsum("...i,oi->...o", inputs, self.kernel_t[...].astype(inputs.dtype))
+        return y if self.bias is None else y + self.bias[...].astype(y.dtype)
+
+    def refresh(self) -> None:
+        self.kernel_t = FrozenCopy(jnp.array(self.kernel[...].T))
 
 
 def store_frozen(stack: nnx.Module, dtype) -> int:
