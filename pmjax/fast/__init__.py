@@ -1,9 +1,11 @@
 """pmjax's fast implementations: drop-ins for reference modules of the plain tree (pmjax/*.py),
 each with the same leaves and the same values to float32 rounding (tests/test_fast_paths.py).
 
-`install(model, cfg)` swaps them in (the class of a module instance, nothing else: the state,
-and so checkpoints and parity.naming, stay the reference's). PanguMotion calls it when built
-with model.fast (the default); model.fast = false runs the reference tree alone.
+`install(model, cfg)` swaps them in: the class of a module instance, and for the packed block
+the transposed kernel copies (FrozenCopy: in no checkpoint, conversion or parameter count;
+`refresh` recomputes them whenever the kernels are assigned). The rest of the state, and so
+checkpoints and parity.naming, stay the reference tree's. PanguMotion calls it when built with
+model.fast (the default); model.fast = false runs the reference tree alone.
 
 Each is kept for a measured speed-up (AMD EPYC Zen 3, 2 vCPU; docs/PERFORMANCE.md items):
 - "llm" (pmjax.fast.llm, with llm.pack_tokens): the frozen block on the packed real tokens
@@ -16,6 +18,9 @@ Each is kept for a measured speed-up (AMD EPYC Zen 3, 2 vCPU; docs/PERFORMANCE.m
 - "im2col_conv" (pmjax.fast.layers): RealMotion train step 2.94 -> 2.58 s (item 10; the agent
   encoder of RealMotion and PanguMotion alike); at the demo's narrow encoder its forward +
   backward is 1.06x.
+Not kept: the packed block's own VJP (a hand-written backward over a second switch): the train
+step within noise of autodiff, its gain was memory (item 13); the fast forward on the padded
+grid (the reference LLMStack is that).
 """
 
 from __future__ import annotations
@@ -25,7 +30,7 @@ from flax import nnx
 __all__ = ["PATHS", "KEPT", "install", "refresh"]
 
 PATHS = ("rows_linear", "im2col_conv", "lane_channel_major", "llm")
-KEPT = ("rows_linear", "im2col_conv", "lane_channel_major", "llm")
+KEPT = PATHS
 
 
 def _swaps(cfg, paths):
