@@ -59,10 +59,15 @@ def install(model: nnx.Module, cfg, paths=KEPT) -> nnx.Module:
     returns it."""
     from .llm import PackedLLMStack, TransposedLinear
 
+    from pmjax.stream import MLN
+
     swaps = _swaps(cfg, paths)
+    # MLN's gamma and beta read one row per scene, (B, 1, D): nothing for rows to gain
+    keep = {id(lin) for _, m in nnx.iter_modules(model) if isinstance(m, MLN)
+            for lin in (m.gamma, m.beta)}
     for _, sub in nnx.iter_modules(model):
         new = swaps.get(type(sub))
-        if new is not None:
+        if new is not None and id(sub) not in keep:
             sub.__class__ = new
     for _, sub in nnx.iter_modules(model):
         if isinstance(sub, PackedLLMStack):           # its frozen linears read kernel_t
