@@ -173,11 +173,16 @@ def load_scenario_npz(path: str | Path) -> dict:
 
 
 class SceneDataset:
-    """Preprocessed scenarios -> samples (make_subscenes), validated against the contract.
+    """Preprocessed scenarios -> samples, validated against the contract.
 
-    `root_or_files`: a folder with `index.json` ({"scenarios": [{"id", "split", "num_actors",
-    "num_lanes", "path"}, ...]}, paths relative to the folder), or a list of `.npz` paths.
-    `split`: keep only the index entries of this split (train / val / test).
+    `root_or_files`: a `pmcore preprocess` folder (`index.json`, pmcore.preprocess), or a list
+    of `.npz` paths. `split`: keep only the index entries of this split (train / val / test).
+
+    A folder whose index records the sub-scene settings of `cfg` (`sample_settings`) is read
+    from its built samples (`.pms`, pmcore.samplefile: one read per sample, `source` =
+    "samples"); with other settings, or from `.npz` paths, each sample is built from its
+    scenario (make_subscenes, `source` = "scenarios"). A folder written by an older pmcore
+    (index version < preprocess.INDEX_VERSION) is refused: re-run pmcore preprocess.
     """
 
     def __init__(self, root_or_files, cfg: DataConfig, split: str | None = None):
@@ -193,16 +198,32 @@ class SceneDataset:
                 rows = raw["scenarios"]
             except (json.JSONDecodeError, KeyError, TypeError) as e:
                 raise ContractError(f"{index}: not a scenario index ({e})") from None
+            from .preprocess import INDEX_VERSION
+            from .samplefile import SAMPLE_VERSION, sample_settings
+
+            version = raw.get("version", 1) if isinstance(raw, dict) else None
+            if version != INDEX_VERSION or raw.get("sample_version") != SAMPLE_VERSION:
+                raise ContractError(
+                    f"{index}: preprocessed by another pmcore (index version {version}, sample "
+                    f"format {raw.get('sample_version')}; this one reads {INDEX_VERSION} / "
+                    f"{SAMPLE_VERSION}): re-run pmcore preprocess --raw RAW --out {root}")
             for key in ("lane_points", "total_steps"):
                 if key in raw and raw[key] != getattr(self.cfg, key):
                     raise ContractError(f"{index}: written with {key}={raw[key]}, but "
                                         f"data.{key}={getattr(self.cfg, key)}")
+            built = raw.get("sample_settings") == sample_settings(self.cfg)
             for i, r in enumerate(rows):
-                if "path" not in r:
-                    raise ContractError(f"{index}: scenarios[{i}] has no 'path'")
+                for key in ("path",) + (("sample", "N", "M") if built else ()):
+                    if key not in r:
+                        raise ContractError(f"{index}: scenarios[{i}] has no {key!r}")
                 if split is None or r.get("split") == split:
-                    self._entries.append({**r, "path": str(root / r["path"])})
+                    e = {**r, "path": str(root / r["path"])}
+                    if built:
+                        e["sample"] = str(root / r["sample"])
+                    self._entries.append(e)
+            self.source = "samples" if built else "scenarios"
         else:
+            self.source = "scenarios"
             for p in root_or_files:
                 self._entries.append({"path": str(p)})
             if split is not None:
@@ -219,10 +240,16 @@ class SceneDataset:
         if not -len(self) <= i < len(self):
             raise IndexError(f"SceneDataset index {i} out of range ({len(self)} scenarios)")
         i %= len(self)
-        path = self.path(i)
+        e = self._entries[i]
+        path = e.get("sample", e["path"]) if self.source == "samples" else e["path"]
         try:
-            sample = make_subscenes(load_scenario_npz(path), self.cfg)
-            dims = validate_sample(sample, where=path)
+            if self.source == "samples":  # checked by read_sample and when it was written
+                from .samplefile import read_sample
+                sample = read_sample(path)
+                dims = {"N": e["N"], "M": e["M"]}
+            else:
+                sample = make_subscenes(load_scenario_npz(path), self.cfg)
+                dims = validate_sample(sample, where=path)
         except (ContractError, KeyError) as e:
             msg = str(e)
             raise ContractError(msg if path in msg else f"{path}: {msg}") from e
@@ -232,12 +259,15 @@ class SceneDataset:
     def sizes(self, exact: bool = False) -> np.ndarray:
         """(len, 2) int array of (N, M) per item, for shape bucketing.
 
+        Read from built samples: the index's exact N and M, no file read. Otherwise
         exact=False uses the index counts (num_actors, num_lanes) where present: upper bounds of
-        N and M, no file read. exact=True (or no counts) builds each sample once; cached.
+        N and M, no file read; exact=True (or no counts) builds each sample once; cached.
         """
         out = np.zeros((len(self), 2), np.int64)
         for i, e in enumerate(self._entries):
-            if i in self._sizes:
+            if self.source == "samples":
+                out[i] = (e["N"], e["M"])
+            elif i in self._sizes:
                 out[i] = self._sizes[i]
             elif not exact and "num_actors" in e and "num_lanes" in e:
                 out[i] = (e["num_actors"], e["num_lanes"])

@@ -3,10 +3,14 @@
 Layout written under `out_dir`:
   <split>/<scenario_id>.npz   contract.SCENARIO_FIELDS arrays (np.savez; strings as unicode
                               arrays), readable with allow_pickle=False (`load_npz`).
+  <split>/<scenario_id>.pms   the scenario's built sample (make_subscenes with the run's data
+                              settings; pmcore.samplefile), what SceneDataset reads.
   index.json                  {"version", "lane_points", "total_steps", "fields",
+                              "sample_version", "sample_settings",
                               "scenarios": [{"id", "split", "num_actors", "num_lanes",
-                              "path" (relative to out_dir), "repairs" (only when ingest
-                              dropped or resampled data: IngestReport counts)}]}
+                              "path" (relative to out_dir), "sample" (its .pms), "N", "M"
+                              (the sample's agent and lane counts), "repairs" (only when
+                              ingest dropped or resampled data: IngestReport counts)}]}
   failures.json               [{"id", "path", "reason"}] of this run.
 
 Every scenario is independent: a failure is recorded and the run goes on. Files are written to a
@@ -27,14 +31,17 @@ import numpy as np
 from tqdm import tqdm
 
 from pmcore.config import DataConfig
-from pmcore.contract import SCENARIO_FIELDS, ContractError, validate_scenario
+from pmcore.contract import SCENARIO_FIELDS, ContractError, validate_sample, validate_scenario
 from pmcore.errors import DataError
 from pmcore.ingest import SPLITS, ScenarioError, ingest_scenario
+from pmcore.samplefile import SAMPLE_VERSION, SUFFIX, sample_settings, write_sample
 
 __all__ = ["Summary", "preprocess", "find_scenarios", "load_npz", "save_npz", "read_index",
-           "INDEX_VERSION"]
+           "scenario_entry", "write_index", "INDEX_VERSION"]
 
-INDEX_VERSION = 1
+# 2: every scenario's built sample (.pms) beside its .npz; a tree of version 1 is refused by
+# SceneDataset with "re-run pmcore preprocess" (which adds the samples in place)
+INDEX_VERSION = 2
 
 
 @dataclasses.dataclass
@@ -107,10 +114,18 @@ def _existing(out_dir: Path, sid: str) -> Path | None:
     return None
 
 
-def _entry(out_dir: Path, path: Path, d: dict) -> dict:
+def scenario_entry(out_dir: Path, path: Path, d: dict, cfg: DataConfig) -> dict:
+    """The index row of a scenario, after writing its sample (.pms) beside `path`."""
+    from pmcore.dataset import make_subscenes
+
+    sample = make_subscenes(d, cfg)
+    dims = validate_sample(sample, where=str(path))
+    spath = path.with_suffix(SUFFIX)
+    write_sample(spath, sample)
     return {"id": str(d["scenario_id"]), "split": str(d["split"]),
             "num_actors": int(d["x_attr"].shape[0]), "num_lanes": int(d["lane_attr"].shape[0]),
-            "path": path.relative_to(out_dir).as_posix()}
+            "path": path.relative_to(out_dir).as_posix(),
+            "sample": spath.relative_to(out_dir).as_posix(), "N": dims["N"], "M": dims["M"]}
 
 
 def _process_one(args: tuple[str, str, DataConfig, str | None]) -> dict:
@@ -122,7 +137,7 @@ def _process_one(args: tuple[str, str, DataConfig, str | None]) -> dict:
         path = out_dir / str(d["split"]) / f"{sid}.npz"
         save_npz(path, d)
         rep = {k: v for k, v in dataclasses.asdict(report).items() if v}
-        entry = _entry(out_dir, path, d)
+        entry = scenario_entry(out_dir, path, d, cfg)
         if rep:
             entry["repairs"] = rep
         return {"status": "done", "id": sid, "entry": entry, "repairs": rep}
@@ -141,6 +156,15 @@ def read_index(out_dir: str | Path) -> dict:
     return json.loads(p.read_text())
 
 
+def write_index(out_dir: str | Path, entries, cfg: DataConfig) -> None:
+    """Writes out_dir/index.json for these scenario_entry rows (sorted by split and id)."""
+    _write_json(Path(out_dir) / "index.json", {
+        "version": INDEX_VERSION, "lane_points": cfg.lane_points, "total_steps": cfg.total_steps,
+        "fields": sorted(SCENARIO_FIELDS), "sample_version": SAMPLE_VERSION,
+        "sample_settings": sample_settings(cfg),
+        "scenarios": sorted(entries, key=lambda e: (e["split"], e["id"]))})
+
+
 def _write_json(path: Path, obj) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     tmp.write_text(json.dumps(obj, indent=1))
@@ -148,7 +172,9 @@ def _write_json(path: Path, obj) -> None:
 
 
 def _check_settings(out_dir: Path, cfg: DataConfig) -> dict[str, dict]:
-    """Index entries of an earlier run; refuses an out_dir made with other data settings."""
+    """Index entries of an earlier run whose samples are current (built by this sample format
+    with these settings; the others are rebuilt from their .npz); refuses an out_dir made with
+    other ingest settings."""
     if not (out_dir / "index.json").exists():
         return {}
     old = read_index(out_dir)
@@ -156,7 +182,10 @@ def _check_settings(out_dir: Path, cfg: DataConfig) -> dict[str, dict]:
         if old.get(key) != getattr(cfg, key):
             raise ValueError(f"{out_dir}/index.json was written with {key}={old.get(key)}, "
                              f"but the config has {getattr(cfg, key)}; use a new --out")
-    return {e["id"]: e for e in old.get("scenarios", [])}
+    if old.get("sample_version") != SAMPLE_VERSION or \
+            old.get("sample_settings") != sample_settings(cfg):
+        return {}
+    return {e["id"]: e for e in old.get("scenarios", []) if "sample" in e}
 
 
 def preprocess(raw_dir: str | Path, out_dir: str | Path, workers: int = 1,
@@ -185,8 +214,9 @@ def preprocess(raw_dir: str | Path, out_dir: str | Path, workers: int = 1,
             continue
         summary.skipped.append(sid)
         entry = old.get(sid)
-        if entry is None or entry["path"] != done.relative_to(out_dir).as_posix():
-            entry = _entry(out_dir, done, load_npz(done))
+        if entry is None or entry["path"] != done.relative_to(out_dir).as_posix() or \
+                not (out_dir / entry["sample"]).is_file():
+            entry = scenario_entry(out_dir, done, load_npz(done), cfg)
         entries[sid] = entry
 
     bar = tqdm(total=len(todo), desc="preprocess", unit="scn", disable=not progress or not todo)
@@ -206,10 +236,7 @@ def preprocess(raw_dir: str | Path, out_dir: str | Path, workers: int = 1,
             summary.failed.append({k: r[k] for k in ("id", "path", "reason")})
     summary.done.sort()
     summary.failed.sort(key=lambda f: f["id"])
-    _write_json(out_dir / "index.json", {
-        "version": INDEX_VERSION, "lane_points": cfg.lane_points, "total_steps": cfg.total_steps,
-        "fields": sorted(SCENARIO_FIELDS),
-        "scenarios": sorted(entries.values(), key=lambda e: (e["split"], e["id"]))})
+    write_index(out_dir, entries.values(), cfg)
     _write_json(out_dir / "failures.json", summary.failed)
     summary.seconds = time.perf_counter() - t0
     return summary

@@ -63,8 +63,13 @@ def _synthetic(out: Path, n: int, cfg, progress: bool, prog: str) -> Path:
     from pmcore.preprocess import preprocess
     from pmcore.synthetic import write_synthetic
 
+    from pmcore.preprocess import INDEX_VERSION
+    from pmcore.samplefile import sample_settings
+
     raw, proc = out / "data" / "raw", processed_dir(out)
-    want = {"seed": int(cfg.train.seed), **synthetic_counts(n)}
+    # the scenes, and what their processed form depends on (rewritten when either changes)
+    want = {"seed": int(cfg.train.seed), **synthetic_counts(n), "format": INDEX_VERSION,
+            "sample_settings": sample_settings(cfg)}
     stamp = out / "data" / _STAMP
     try:
         have = json.loads(stamp.read_text())

@@ -220,26 +220,45 @@ def test_lane_box_and_outlier_rules_on_shrunken_limits(scenarios, cfg):
 
 @needs_data
 def test_scene_dataset_reads_index_and_files(scenarios, cfg, tmp_path):
+    from pmcore.preprocess import save_npz, scenario_entry, write_index
+
     rows = []
     for sid, sc in scenarios.items():
-        (tmp_path / IDS[sid]).mkdir(exist_ok=True)
         p = tmp_path / IDS[sid] / f"{sid}.npz"
-        np.savez(p, **{k: np.asarray(v) for k, v in sc.items()})
-        rows.append({"id": sid, "split": IDS[sid], "num_actors": len(sc["agent_ids"]),
-                     "num_lanes": len(sc["lane_positions"]), "path": f"{IDS[sid]}/{sid}.npz"})
-    (tmp_path / "index.json").write_text(json.dumps({"scenarios": rows}))
+        save_npz(p, {k: np.asarray(v) for k, v in sc.items()})
+        rows.append(scenario_entry(tmp_path, p, sc, cfg))
+    write_index(tmp_path, rows, cfg)
     ds = SceneDataset(tmp_path, cfg, split="train")
-    assert len(ds) == 2
+    assert len(ds) == 2 and ds.source == "samples"
     sizes = ds.sizes(exact=True)
     assert sorted(map(tuple, sizes)) == [(13, 53), (20, 71)]
+    # the built samples (.pms) are the samples make_subscenes builds from the .npz, bit for bit
+    for i in range(len(ds)):
+        got, want = ds[i], make_subscenes(scenarios[Path(ds.path(i)).stem], cfg)
+        assert sorted(got) == sorted(want)
+        for k, v in want.items():
+            if isinstance(v, str):
+                assert got[k] == v, k
+            else:
+                assert got[k].dtype == v.dtype and np.array_equal(got[k], v), k
     assert ds.sizes(exact=True).tolist() == sizes.tolist()
     everything = SceneDataset(tmp_path, cfg)
     assert len(everything) == 4
-    assert (everything.sizes()[:, 0] == [r["num_actors"] for r in rows]).all()  # index bounds
+    # other sub-scene settings: samples built from the scenarios (not the stale .pms)
+    other = dataclasses.replace(cfg, agent_radius=20.0)
+    rebuilt = SceneDataset(tmp_path, other, split="train")
+    assert rebuilt.source == "scenarios"
+    assert rebuilt[0]["x_valid"].shape[1] < ds[0]["x_valid"].shape[1]
+    assert rebuilt.sizes(exact=True)[0, 0] == rebuilt[0]["x_valid"].shape[1]
     files = SceneDataset([tmp_path / "test" / "0a0af725-fbc3-41de-b969-3be718f694e2.npz"], cfg)
     assert "target" not in files[0] and files[0]["split"] == "test"
     with pytest.raises(IndexError):
         files[1]
+    # a tree of an older pmcore (index version 1, no samples): one line that says what to do
+    index = json.loads((tmp_path / "index.json").read_text())
+    (tmp_path / "index.json").write_text(json.dumps({"scenarios": index["scenarios"]}))
+    with pytest.raises(ContractError, match="re-run pmcore preprocess"):
+        SceneDataset(tmp_path, cfg)
     t0 = time.perf_counter()
     for _ in range(5):
         make_subscenes(scenarios["00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff"], cfg)
