@@ -6,6 +6,7 @@ and torch with torch.from_numpy; this module imports neither.
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -16,7 +17,7 @@ import numpy as np
 from .config import DataConfig
 from .contract import BATCH_FIELDS, META_FIELDS, ContractError, validate_batch
 
-__all__ = ["collate", "bucket", "epoch_order", "shard_indices", "batch_indices",
+__all__ = ["collate", "collate_flat", "batch_from_flat", "bucket", "epoch_order", "shard_indices", "batch_indices",
            "bucket_shapes", "BatchLoader", "PACK_BUCKETS", "PACK_MULTIPLE", "pack_sizes",
            "pack_size"]
 
@@ -62,8 +63,16 @@ def collate(samples: Sequence[dict], cfg) -> dict:
     """Samples (G, N_i, ...) -> batch (G, B, N, ...), N and M padded to their buckets.
 
     N = bucket(max N_i, data.agent_bucket), M = bucket(max M_i, data.lane_bucket); padding is
-    0 / False. META_FIELDS become (B,) unicode arrays.
+    0 / False. META_FIELDS become (B,) unicode arrays. The arrays are views of one buffer
+    (`collate_flat`).
     """
+    return batch_from_flat(collate_flat(samples, cfg))
+
+
+def collate_flat(samples: Sequence[dict], cfg) -> tuple:
+    """collate's batch as (buffer, layout, meta): every array in one zero-initialised uint8
+    buffer (one allocation, and one shared-memory block when a worker process hands it over),
+    layout ((name, dtype, shape, offset), ...), meta {META_FIELDS: [str] * B}."""
     cfg = _data_cfg(cfg)
     if not samples:
         raise ValueError("collate: empty list of samples")
@@ -77,24 +86,47 @@ def collate(samples: Sequence[dict], cfg) -> dict:
     size = {"N": bucket(max(s["x_valid"].shape[1] for s in samples), cfg.agent_bucket),
             "M": bucket(max(s["lane_valid"].shape[1] for s in samples), cfg.lane_bucket)}
     B = len(samples)
-    out = {}
+    layout, off = [], 0
     for k in keys:
         first = samples[0][k]
         pad = _PAD_AXIS[k]
         shape = list(first.shape)
         if pad is not None:
             shape[pad[1]] = size[pad[0]]
-        arr = np.zeros([shape[0], B] + shape[1:], first.dtype)  # (G, B, ...)
+        shape = (shape[0], B, *shape[1:])                        # (G, B, ...)
+        layout.append((k, first.dtype.str, shape, off))
+        off += -(-first.dtype.itemsize * math.prod(shape) // 64) * 64
+    buf = np.zeros(off, np.uint8)
+    arrays = _views(buf, layout)
+    for k in keys:
+        arr, G = arrays[k], arrays[k].shape[0]
         for b, s in enumerate(samples):
             v = s[k]
-            if v.shape[0] != shape[0]:
+            if v.shape[0] != G:
                 raise ContractError(f"collate: {k} of sample {b} has G={v.shape[0]}, "
-                                    f"sample 0 has G={shape[0]}")
-            arr[(slice(None), b) + tuple(slice(0, n) for n in v.shape[1:])] = v
-        out[k] = arr
+                                    f"sample 0 has G={G}")
+            if v.ndim == 1:
+                arr[:, b] = v
+            elif v.ndim == 2:
+                arr[:, b, :v.shape[1]] = v
+            else:
+                arr[(slice(None), b) + tuple(slice(0, n) for n in v.shape[1:])] = v
+    meta = {m: [str(s[m]) for s in samples] for m in META_FIELDS}
+    validate_batch({**arrays, **{m: np.array(v) for m, v in meta.items()}})
+    return buf, tuple(layout), meta
+
+
+def _views(buf: np.ndarray, layout) -> dict:
+    return {k: buf[off:off + np.dtype(dt).itemsize * math.prod(shape)].view(dt).reshape(shape)
+            for k, dt, shape, off in layout}
+
+
+def batch_from_flat(flat: tuple) -> dict:
+    """The batch dict of a collate_flat result (arrays are views of its buffer)."""
+    buf, layout, meta = flat
+    out = _views(np.asarray(buf), layout)
     for m in META_FIELDS:
-        out[m] = np.array([str(s[m]) for s in samples])
-    validate_batch(out)
+        out[m] = np.array(meta[m])
     return out
 
 
@@ -147,8 +179,8 @@ _DONE = object()
 class BatchLoader:
     """Iterates collated batches of a dataset, epoch by epoch, prefetched in a background thread.
 
-    `loader.epoch(e)` yields the batches of epoch e (order fixed by seed and e; this rank's shard
-    of it); `iter(loader)` uses the epoch set by `set_epoch`. num_workers > 0 builds samples in
+    `loader.epoch(e, start)` yields the batches of epoch e from batch `start` on (order fixed by
+    seed and e; this rank's shard of it; the batches before `start` are not built); `iter(loader)` uses the epoch set by `set_epoch`. num_workers > 0 builds samples in
     that many threads and keeps up to `prefetch` batches ready in a bounded queue; an exception
     in a worker is raised in the consumer. num_workers = 0 works in the caller's thread.
     """
@@ -194,8 +226,8 @@ class BatchLoader:
             [self.dataset[i] for i in items]
         return collate(samples, self.cfg)
 
-    def epoch(self, epoch: int) -> Iterator[dict]:
-        batches = self.indices(epoch)
+    def epoch(self, epoch: int, start: int = 0) -> Iterator[dict]:
+        batches = self.indices(epoch)[start:]
         if self.num_workers <= 0:
             for idx in batches:
                 yield self._make(idx, None)
