@@ -69,10 +69,12 @@ def collate(samples: Sequence[dict], cfg) -> dict:
     return batch_from_flat(collate_flat(samples, cfg))
 
 
-def collate_flat(samples: Sequence[dict], cfg) -> tuple:
+def collate_flat(samples: Sequence[dict], cfg, pad_to: tuple[int, int] | None = None) -> tuple:
     """collate's batch as (buffer, layout, meta): every array in one zero-initialised uint8
     buffer (one allocation, and one shared-memory block when a worker process hands it over),
-    layout ((name, dtype, shape, offset), ...), meta {META_FIELDS: [str] * B}."""
+    layout ((name, dtype, shape, offset), ...), meta {META_FIELDS: [str] * B}. pad_to: (N, M)
+    to pad to at least (data parallelism: the bucket of the global batch, so that every
+    process's share has one shape)."""
     cfg = _data_cfg(cfg)
     if not samples:
         raise ValueError("collate: empty list of samples")
@@ -85,6 +87,8 @@ def collate_flat(samples: Sequence[dict], cfg) -> tuple:
                                 " with and without targets?)")
     size = {"N": bucket(max(s["x_valid"].shape[1] for s in samples), cfg.agent_bucket),
             "M": bucket(max(s["lane_valid"].shape[1] for s in samples), cfg.lane_bucket)}
+    if pad_to is not None:
+        size = {"N": max(size["N"], int(pad_to[0])), "M": max(size["M"], int(pad_to[1]))}
     B = len(samples)
     layout, off = [], 0
     for k in keys:
@@ -199,15 +203,16 @@ class BatchLoader:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         shard_indices(np.zeros(0), rank, world)  # checks rank / world
         self._epoch = 0
+        from .loader import RunBatches
+        self._run = RunBatches(dataset, self.cfg, self.batch_size, seed, shuffle, drop_last,
+                               rank, world)
 
     def set_epoch(self, epoch: int) -> None:
         self._epoch = int(epoch)
 
     def indices(self, epoch: int) -> list[np.ndarray]:
-        """This rank's batches of dataset indices for an epoch."""
-        order = epoch_order(len(self.dataset), self.seed, epoch, self.shuffle)
-        return batch_indices(shard_indices(order, self.rank, self.world), self.batch_size,
-                             self.drop_last)
+        """This rank's batches of dataset indices for an epoch (pmcore.loader.RunBatches)."""
+        return self._run.indices(epoch)
 
     def __len__(self) -> int:
         per_rank = -(-len(self.dataset) // self.world)
@@ -220,17 +225,17 @@ class BatchLoader:
     def __iter__(self) -> Iterator[dict]:
         return self.epoch(self._epoch)
 
-    def _make(self, idx: np.ndarray, pool) -> dict:
-        items = [int(i) for i in idx]
+    def _make(self, epoch: int, k: int, pool) -> dict:
+        items = [int(i) for i in self.indices(epoch)[k]]
         samples = list(pool.map(self.dataset.__getitem__, items)) if pool else \
             [self.dataset[i] for i in items]
-        return collate(samples, self.cfg)
+        return batch_from_flat(collate_flat(samples, self.cfg, self._run.pad_to(epoch, k)))
 
     def epoch(self, epoch: int, start: int = 0) -> Iterator[dict]:
-        batches = self.indices(epoch)[start:]
+        batches = range(start, len(self.indices(epoch)))
         if self.num_workers <= 0:
-            for idx in batches:
-                yield self._make(idx, None)
+            for k in batches:
+                yield self._make(epoch, k, None)
             return
         q: queue.Queue = queue.Queue(maxsize=self.prefetch)
         stop = threading.Event()
@@ -247,8 +252,8 @@ class BatchLoader:
         def produce():
             try:
                 with ThreadPoolExecutor(self.num_workers) as pool:
-                    for idx in batches:
-                        if stop.is_set() or not put(self._make(idx, pool)):
+                    for k in batches:
+                        if stop.is_set() or not put(self._make(epoch, k, pool)):
                             return
                 put(_DONE)
             except BaseException as e:  # handed to the consumer

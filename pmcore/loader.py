@@ -19,7 +19,8 @@ import time
 
 import numpy as np
 
-from .batching import batch_from_flat, batch_indices, collate_flat, epoch_order, shard_indices
+from .batching import (batch_from_flat, batch_indices, bucket, collate_flat, epoch_order,
+                       shard_indices)
 
 __all__ = ["RunBatches", "batches_per_epoch", "epoch_batches", "STAGES"]
 
@@ -59,6 +60,7 @@ class RunBatches:
                                            self.drop_last)
         self.timings: dict[str, float] | None = None
         self._cached: tuple[int, list[np.ndarray]] | None = None
+        self._sizes: np.ndarray | None = None
 
     def __len__(self) -> int:
         return self.per_epoch
@@ -78,16 +80,31 @@ class RunBatches:
     def record_of(self, epoch: int, batch: int = 0) -> int:
         return int(epoch) * self.per_epoch + int(batch)
 
+    def pad_to(self, epoch: int, k: int) -> tuple[int, int] | None:
+        """With world > 1: the bucketed (N, M) of batch k over every rank's share (from the
+        dataset's `sizes()`: the index's counts, no file read), so that the shares have one
+        shape (pmjax assembles them into one global array); None on one process."""
+        if self.world == 1 or not hasattr(self.dataset, "sizes"):
+            return None
+        if self._sizes is None:
+            self._sizes = np.asarray(self.dataset.sizes())
+        every = np.concatenate([epoch_batches(len(self.dataset), self.batch_size, self.seed,
+                                              epoch, self.shuffle, r, self.world,
+                                              self.drop_last)[k] for r in range(self.world)])
+        n, m = self._sizes[every].max(0)
+        return bucket(n, self.cfg.agent_bucket), bucket(m, self.cfg.lane_bucket)
+
     def flat(self, epoch: int, k: int) -> tuple:
         """Batch k of an epoch as pmcore.batching.collate_flat of its samples (what a worker
         process hands over: one buffer)."""
         idx = self.indices(epoch)[k]
         if self.timings is None:
-            return collate_flat([self.dataset[int(i)] for i in idx], self.cfg)
+            return collate_flat([self.dataset[int(i)] for i in idx], self.cfg,
+                                self.pad_to(epoch, k))
         t0 = time.perf_counter()
         samples = [self.dataset[int(i)] for i in idx]
         t1 = time.perf_counter()
-        out = collate_flat(samples, self.cfg)
+        out = collate_flat(samples, self.cfg, self.pad_to(epoch, k))
         self.timings["read"] += t1 - t0
         self.timings["collate"] += time.perf_counter() - t1
         return out

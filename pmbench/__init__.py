@@ -1,0 +1,1 @@
+"""Benchmarks of the project (`pmcore bench ...`): figures printed and written as JSON."""
