@@ -3,6 +3,7 @@
     pmcore synth --out DIR --scenes N --seed S [--split train]
     pmcore preprocess --raw DIR --out DIR [--workers N] [--config FILE] [--split SPLIT]
     pmcore bench preprocess [--raw DIR] [--synthetic N] [--json FILE]
+    pmcore bench loader --data DIR [--workers W] [--batch B] [--json FILE]
 
 New subcommands: add a `_add_<name>(sub)` parser builder and a handler to COMMANDS. Errors
 are one line on stderr with exit status 2 (pmcore.errors; --debug or PM_DEBUG=1 for the
@@ -62,6 +63,9 @@ def _preprocess(args) -> int:
 
 
 def _bench(args) -> int:
+    if args.what == "loader":
+        from pmbench.loader import run_loader_bench
+        return run_loader_bench(args)
     from pmcore.preprocess_bench import bench_preprocess, format_bench
 
     res = bench_preprocess(args.raw, synthetic=args.synthetic, repeats=args.repeats,
@@ -125,6 +129,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5, help="timed calls per scenario (default 5)")
     p.add_argument("--config", default=None, help="preset name or TOML file ([data] used)")
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+    from pmbench.loader import add_loader_parser
+    add_loader_parser(b)
     return ap
 
 

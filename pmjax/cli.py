@@ -157,12 +157,15 @@ def _trainer(cfg, steps_per_epoch: int):
 
 
 def _loader(ds, cfg, shuffle: bool, batch_size=None):
+    """Grain (pmjax.data): data.num_workers worker processes for training; evaluation, read
+    again at every validation, in this process (no worker start-up per pass)."""
     import jax
-    from pmcore.batching import BatchLoader
+    from pmjax.data import make_loader
 
-    return BatchLoader(ds, cfg, batch_size=batch_size, seed=cfg.train.seed, shuffle=shuffle,
+    return make_loader(ds, cfg, batch_size=batch_size, seed=cfg.train.seed, shuffle=shuffle,
                        drop_last=shuffle and jax.device_count() > 1,
-                       rank=jax.process_index(), world=jax.process_count())
+                       rank=jax.process_index(), world=jax.process_count(),
+                       num_workers=None if shuffle else 0)
 
 
 def _plots(trainer, loader, out: Path, n: int) -> None:
@@ -231,6 +234,7 @@ def _cmd_train(args, cfg) -> int:
         if ck.candidates():
             meta = ck.restore_newest(trainer)
             start_epoch, start_batch = meta["epoch"], meta["batch_in_epoch"]
+            train_loader.restore(meta.get("loader"))  # the Grain iterator's saved state
             say(f"pmjax train: resumed from {meta['restored_from']} at step {meta['step']}, "
                 f"epoch {start_epoch}, batch {start_batch}")
         else:

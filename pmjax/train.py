@@ -227,6 +227,11 @@ def check_finite_eval(step: int, metrics: dict) -> None:
                              "stops here and no best checkpoint holds this step")
 
 
+def _loader_state(loader) -> dict | None:
+    """{"loader": the loader's resume state} for the checkpoint meta (pmjax.data.GrainLoader)."""
+    return {"loader": loader.state()} if hasattr(loader, "state") else None
+
+
 def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=None,
         start_epoch: int = 0, start_batch: int = 0, progress: bool = True, echo=None) -> dict:
     """Epochs of train steps with JSONL logging (`<out>/log.jsonl`, pmcore.rundata: train rows
@@ -255,12 +260,11 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
     done, first = False, True
     for epoch in range(start_epoch, t.epochs):
         lr = float(lr_at_epoch(t, epoch))
-        bar = tqdm(train_loader.epoch(epoch), total=len(train_loader), desc=f"epoch {epoch}",
-                   disable=not progress or jax.process_index() != 0)
+        skip = start_batch if epoch == start_epoch else 0  # not built (loader.epoch's start)
+        bar = tqdm(train_loader.epoch(epoch, skip), total=len(train_loader), initial=skip,
+                   desc=f"epoch {epoch}", disable=not progress or jax.process_index() != 0)
         t0 = time.perf_counter()
-        for i, batch in enumerate(bar):
-            if epoch == start_epoch and i < start_batch:
-                continue
+        for i, batch in enumerate(bar, start=skip):
             if first:
                 echo(COMPILE_NOTE)
                 first = False
@@ -273,14 +277,14 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
                            "time_s": time.perf_counter() - t0})
                 bar.set_postfix(loss=f"{row['loss']:.3f}", ade=f"{row['minADE6']:.2f}")
             if checkpointer and t.ckpt_every_steps and step % t.ckpt_every_steps == 0:
-                checkpointer.save(trainer, epoch, i + 1)
+                checkpointer.save(trainer, epoch, i + 1, extra=_loader_state(train_loader))
             if t.max_steps and step >= t.max_steps:
                 done = True
                 break
         finished_epoch = not done
         if checkpointer:
             checkpointer.save(trainer, epoch + 1 if finished_epoch else epoch,
-                              0 if finished_epoch else i + 1)
+                              0 if finished_epoch else i + 1, extra=_loader_state(train_loader))
         last_epoch = epoch == t.epochs - 1 or done
         if val_loader is not None and ((t.eval_every_epochs and (epoch + 1) % t.eval_every_epochs
                                         == 0) or last_epoch):

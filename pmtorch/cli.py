@@ -105,11 +105,13 @@ def _model_from(args, info):
 
 
 def _loader(ds, cfg, info, train: bool):
-    from pmcore.batching import BatchLoader
+    """torch DataLoader (pmtorch.data): data.num_workers worker processes for training;
+    evaluation, read again at every validation, in this process."""
+    from pmtorch.data import make_loader
 
     bs = cfg.data.batch_size if train else cfg.eval.batch_size
-    return BatchLoader(ds, cfg, batch_size=bs, seed=cfg.train.seed, shuffle=train,
-                       rank=info.rank, world=info.world)
+    return make_loader(ds, cfg, batch_size=bs, seed=cfg.train.seed, shuffle=train,
+                       rank=info.rank, world=info.world, num_workers=None if train else 0)
 
 
 def _plots(model, cfg, loader, out: Path, limit: int) -> list[str]:

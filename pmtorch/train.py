@@ -276,7 +276,8 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
 
     def meta(epoch, pos):
         return {"step": step, "epoch": epoch, "batch_in_epoch": pos, "data_seed": tc.seed,
-                "world": info.world}
+                "world": info.world,
+                **({"loader": train_loader.state()} if hasattr(train_loader, "state") else {})}
 
     history, done, epoch = [], False, start_epoch
     for epoch in range(start_epoch, tc.epochs):
@@ -287,12 +288,13 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
             from tqdm import tqdm
             bar = tqdm(total=len(train_loader), desc=f"epoch {epoch}", leave=False)
         t0 = time.perf_counter()
-        pos = 0
-        for pos, batch in enumerate(train_loader.epoch(epoch), start=1):
+        first = skip if epoch == start_epoch else 0  # not built (loader.epoch's start)
+        pos = first
+        if bar is not None:
+            bar.update(first)
+        for pos, batch in enumerate(train_loader.epoch(epoch, first), start=first + 1):
             if bar is not None:
                 bar.update(1)
-            if epoch == start_epoch and pos <= skip:
-                continue
             row = train_step(runner, opt, batch, cfg, info)
             step += 1
             check_finite_step(step, row, batch)

@@ -29,8 +29,8 @@ class FakeLoader:
     def __len__(self):
         return 3
 
-    def epoch(self, e):
-        for i in range(3):
+    def epoch(self, e, start=0):
+        for i in range(start, 3):
             yield fake_batch(self.cfg, B=2, N=4, M=6, seed=100 * e + i)
 
 

@@ -1,0 +1,161 @@
+"""`pmcore bench loader`: samples (three-frame clips) per second delivered by each loader, and
+where a sample's time goes.
+
+Stages, in one process on the same scenes: `npz` (np.load + contract check of the preprocessed
+scenario), `subscenes` (pmcore.dataset.make_subscenes: what every epoch cost before samples
+were built at preprocessing time), `read` (pmcore.samplefile.read_sample of the built sample:
+what a sample costs now), `collate` (pmcore.batching.collate_flat per sample). Loaders:
+pmcore.batching.BatchLoader (threads), pmjax.data.GrainLoader and pmtorch.data.TorchLoader
+(worker processes), each at 0 workers and at W; the workers' start-up is timed apart from the
+steady rate (the first epoch is not counted). The runs of one call are interleaved (loader by
+loader, then again), so their ratios are comparable on a shared machine; the load average is
+recorded.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+
+__all__ = ["bench_loader", "format_loader_bench", "add_loader_parser", "run_loader_bench"]
+
+LOADERS = ("threads", "grain", "torch")
+
+
+def _stage_times(ds, cfg, count: int) -> dict:
+    from pmcore.batching import collate_flat
+    from pmcore.dataset import load_scenario_npz, make_subscenes
+    from pmcore.samplefile import read_sample
+
+    idx = list(range(min(count, len(ds))))
+    out = {}
+    t0 = time.perf_counter()
+    scenarios = [load_scenario_npz(ds.path(i)) for i in idx]
+    out["npz"] = (time.perf_counter() - t0) / len(idx)
+    t0 = time.perf_counter()
+    built = [make_subscenes(s, cfg.data) for s in scenarios]
+    out["subscenes"] = (time.perf_counter() - t0) / len(idx)
+    if ds.source == "samples":
+        t0 = time.perf_counter()
+        built = [read_sample(ds._entries[i]["sample"]) for i in idx]
+        out["read"] = (time.perf_counter() - t0) / len(idx)
+    B = cfg.data.batch_size
+    t0 = time.perf_counter()
+    for k in range(0, len(built) - B + 1, B):
+        collate_flat(built[k:k + B], cfg)
+    out["collate"] = (time.perf_counter() - t0) / max(1, len(built) // B * B)
+    return {k: v * 1e3 for k, v in out.items()}
+
+
+def _make(kind: str, ds, cfg, workers: int, epochs: int):
+    kw = dict(batch_size=cfg.data.batch_size, seed=0, shuffle=True, num_workers=workers)
+    if kind == "threads":
+        from pmcore.batching import BatchLoader
+        return BatchLoader(ds, cfg, **kw)
+    if kind == "grain":
+        from pmjax.data import GrainLoader
+        return GrainLoader(ds, cfg, rank=0, world=1, epochs=epochs, **kw)
+    from pmtorch.data import TorchLoader
+    return TorchLoader(ds, cfg, epochs=epochs, **kw)
+
+
+def _rate(kind: str, ds, cfg, workers: int, epochs: int) -> dict:
+    loader = _make(kind, ds, cfg, workers, epochs + 1)
+    t0 = time.perf_counter()
+    for _ in loader.epoch(0):
+        pass
+    t1 = time.perf_counter()
+    n = 0
+    for e in range(1, epochs + 1):
+        for b in loader.epoch(e):
+            n += b["x_valid"].shape[1]
+    t2 = time.perf_counter()
+    if hasattr(loader, "close"):
+        loader.close()
+    return {"samples_per_s": n / (t2 - t1), "first_epoch_s": t1 - t0, "samples": n}
+
+
+def bench_loader(data: str | Path, config: str = "demo", workers: int = 2,
+                 batch: int | None = None, epochs: int = 4, rounds: int = 2,
+                 loaders=LOADERS, split: str = "train") -> dict:
+    """The figures of the module doc, as a dict (JSON-ready)."""
+    import dataclasses
+
+    from pmcore.config import load_config
+    from pmcore.dataset import SceneDataset
+
+    cfg = load_config(config)
+    if batch:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, batch_size=batch))
+    ds = SceneDataset(data, cfg.data, split=split)
+    if len(ds) == 0:
+        from pmcore.errors import DataError
+        raise DataError(f"--data {data}: no {split} scenes")
+    res = {"data": str(data), "config": config, "scenes": len(ds), "source": ds.source,
+           "batch": cfg.data.batch_size, "workers": workers, "epochs_timed": epochs,
+           "cpus": len(os.sched_getaffinity(0)), "load_before": os.getloadavg()[0],
+           "stage_ms_per_sample": _stage_times(ds, cfg, 64), "loaders": {}}
+    runs: dict = {}
+    for _ in range(rounds):
+        for kind in loaders:
+            for w in sorted({0, 1, workers}):
+                runs.setdefault(f"{kind}/{w}", []).append(_rate(kind, ds, cfg, w, epochs))
+    for key, rs in runs.items():
+        best = max(rs, key=lambda r: r["samples_per_s"])
+        res["loaders"][key] = {**best, "all_samples_per_s": [r["samples_per_s"] for r in rs]}
+    for kind in loaders:
+        one, w = res["loaders"].get(f"{kind}/1"), res["loaders"].get(f"{kind}/{workers}")
+        if one and w and workers > 1:
+            res["loaders"][f"{kind}/{workers}"]["scaling_vs_1"] = \
+                w["samples_per_s"] / one["samples_per_s"] / workers
+    res["load_after"] = os.getloadavg()[0]
+    fastest = max(res["loaders"].items(), key=lambda kv: kv[1]["samples_per_s"])
+    res["samples_per_s"] = fastest[1]["samples_per_s"]
+    res["fastest"] = fastest[0]
+    return res
+
+
+def format_loader_bench(res: dict) -> str:
+    st = res["stage_ms_per_sample"]
+    lines = [f"loader bench: {res['scenes']} scenes of {res['data']} ({res['source']}), batch "
+             f"{res['batch']}, {res['cpus']} CPUs, load average {res['load_before']:.1f} -> "
+             f"{res['load_after']:.1f}",
+             "  per sample (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in st.items())]
+    for key, r in res["loaders"].items():
+        extra = f", {r['scaling_vs_1']:.2f}x linear vs 1 worker" if "scaling_vs_1" in r else ""
+        lines.append(f"  {key:<10} {r['samples_per_s']:8.0f} samples/s (first epoch "
+                     f"{r['first_epoch_s']:.2f} s{extra})")
+    lines.append(f"samples_per_s {res['samples_per_s']:.0f} ({res['fastest']})")
+    return "\n".join(lines)
+
+
+def add_loader_parser(sub) -> None:
+    p = sub.add_parser("loader", help="samples/s of the loaders and per-stage time per sample",
+                       description=__doc__.split("\n\n")[1])
+    p.add_argument("--data", type=Path, required=True, help="a `pmcore preprocess` output folder")
+    p.add_argument("--workers", type=int, default=2, help="worker processes/threads (default 2)")
+    p.add_argument("--batch", type=int, default=None, help="batch size (default: the preset's)")
+    p.add_argument("--config", default="demo", help="preset or TOML (default demo)")
+    p.add_argument("--epochs", type=int, default=4, help="timed epochs per run (default 4)")
+    p.add_argument("--rounds", type=int, default=2, help="interleaved rounds (default 2)")
+    p.add_argument("--loaders", default=",".join(LOADERS),
+                   help=f"comma-separated subset of {','.join(LOADERS)}")
+    p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
+
+
+def run_loader_bench(args) -> int:
+    loaders = tuple(x for x in args.loaders.split(",") if x)
+    bad = [x for x in loaders if x not in LOADERS]
+    if bad:
+        from pmcore.errors import UserError
+        raise UserError(f"--loaders: unknown {bad} (choose from {', '.join(LOADERS)})")
+    res = bench_loader(args.data, args.config, args.workers, args.batch, args.epochs,
+                       args.rounds, loaders)
+    print(format_loader_bench(res))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=1))
+        print(f"wrote {args.json}")
+    return 0
