@@ -179,6 +179,9 @@ def _plots(trainer, loader, out: Path, n: int) -> None:
         for b in range(batch["x_valid"].shape[1]):
             if done >= n:
                 return
+            if out is None:  # a process other than the first: predictions only
+                done += 1
+                continue
             plot_scene(batch_item(batch, b), pred["y_hat"][b], softmax(pred["pi"][b:b + 1])[0],
                        path=out / f"scene_{batch['scenario_id'][b]}.png")
             done += 1
@@ -255,7 +258,8 @@ def _cmd_train(args, cfg) -> int:
     val = fit(trainer, train_loader, out, val_loader, ck, start_epoch, start_batch,
               progress=not args.no_progress, echo=say)
     ck.close()
-    if not main_process:
+    if not main_process:  # the plots' predictions are collective: every process runs them
+        _plots(trainer, val_loader, None, cfg.eval.plot_scenes)
         return 0
     write_atomic(out / METRICS_NAME, json.dumps(val, indent=1) + "\n")
     plot_learning_curve(out / LOG_NAME, out / CURVE_NAME, title=f"{out.name}: learning curve "

@@ -192,8 +192,12 @@ def evaluate(trainer: Trainer, loader, epoch: int = 0, progress: bool = False) -
     acc = MetricAccumulator()
     for batch in tqdm(loader.epoch(epoch), total=len(loader), desc="eval", disable=not progress,
                       leave=False):
-        out = jax.device_get(trainer.predict(batch))
-        acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], trainer.cfg.eval)
+        out = jax.device_get(trainer.predict(batch))  # the global batch's (replicated)
+        y = batch["target"][-1][:, 0]
+        if jax.process_count() > 1:  # this process's rows -> the global batch's, in its order
+            from jax.experimental import multihost_utils
+            y = np.asarray(multihost_utils.process_allgather(y, tiled=True))
+        acc.update(out["y_hat"], out["pi"], y, trainer.cfg.eval)
         # the clip loss of the batch, once per scene: the mean over scenes, as pmtorch
         acc.add({"val_loss": np.full(out["y_hat"].shape[0], float(out["loss"]))})
     result = acc.compute()

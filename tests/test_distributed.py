@@ -95,3 +95,52 @@ def test_torchrun_two_processes_equal_one(tmp_path):
     _single("torch", tmp_path / "single.npz")
     _wait(procs)
     _compare(tmp_path / "single.npz", tmp_path / "multi.npz", 1e-5)
+
+
+@pytest.mark.heavy
+def test_pmjax_train_command_on_two_processes(tmp_path):
+    """The multi-host command of docs/SCALE.md on one machine: two `pmjax train` processes of
+    batch 2 (JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, one shared --out)
+    log the losses and validation metrics of one process of batch 4 on the same scenes."""
+    import json
+
+    from pmcore.config import load_config
+    from pmcore.preprocess import preprocess
+    from pmcore.synthetic import write_synthetic
+
+    sets = ["data.split_points=[50]", "data.history_steps=30", "model.dropout=0",
+            "model.attn_dropout=0", "model.drop_path=0", "model.agent_drop_path=0",
+            "train.epochs=1", "train.log_every=1", "eval.plot_scenes=1"]
+    cfg = load_config("tiny", sets)
+    write_synthetic(tmp_path / "raw", 8, seed=0)
+    write_synthetic(tmp_path / "raw", 4, seed=1, split="val")
+    preprocess(tmp_path / "raw", tmp_path / "data", cfg=cfg.data, progress=False)
+
+    def cmd(out, batch):
+        args = ["train", "--config", "tiny", "--data", str(tmp_path / "data"), "--out",
+                str(out), "--no-progress", *sum([["--set", s] for s in sets], []),
+                "--set", f"data.batch_size={batch}"]
+        return [sys.executable, "-c", "import sys; from pmjax.cli import main; "
+                "sys.exit(main(sys.argv[1:]))", *args]
+
+    port = _port()
+    procs = [subprocess.Popen(cmd(tmp_path / "multi", 2), cwd=ROOT,
+                              env=_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}",
+                                       JAX_NUM_PROCESSES="2", JAX_PROCESS_ID=str(i)),
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for i in range(2)]
+    procs.append(subprocess.Popen(cmd(tmp_path / "single", 4), cwd=ROOT, env=_env(),
+                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    _wait(procs, timeout=1200)
+
+    def rows(run):
+        return [json.loads(x) for x in (tmp_path / run / "log.jsonl").read_text().splitlines()]
+
+    multi, single = rows("multi"), rows("single")
+    assert [(r["split"], r["step"]) for r in multi] == [(r["split"], r["step"]) for r in single]
+    assert [r["step"] for r in single if r["split"] == "train"] == [1, 2]
+    for a, b in zip(single, multi):
+        for k in ("loss", "grad_norm", "minADE6", "minFDE6", "val_loss"):
+            if k in a:
+                assert abs(a[k] - b[k]) <= 1e-5 * max(1.0, abs(a[k])), (a["step"], k, a[k], b[k])
+    assert (tmp_path / "multi" / "metrics.json").is_file()

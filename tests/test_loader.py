@@ -92,9 +92,11 @@ def test_grain_state_resumes_mid_epoch(scenes):
     _same(full[4:], rest)
 
 
+@pytest.mark.heavy
 def test_torch_fit_killed_mid_epoch_resumes_exactly(scenes, tmp_path):
     """pmtorch fit on TorchLoader: stopped after 4 of 6 steps (epoch 1, batch 1), resumed from
-    its checkpoint, the parameters equal an uninterrupted run's."""
+    its checkpoint, the parameters equal an uninterrupted run's. Heavy: 12 train steps, over a
+    minute on 2 shared cores."""
     import dataclasses
 
     import torch
