@@ -77,9 +77,48 @@ def _rate(kind: str, ds, cfg, workers: int, epochs: int) -> dict:
     return {"samples_per_s": n / (t2 - t1), "first_epoch_s": t1 - t0, "samples": n}
 
 
+def train_step_overhead(ds, cfg, workers: int, steps: int, blocks: int = 4) -> dict:
+    """pmjax train steps fed by GrainLoader (`workers` processes) against steps on one resident
+    batch, in alternating blocks of `steps` (same process, same compiled step): the median
+    step time of each and their ratio. The loader's batches are padded to the resident batch's
+    shape (one compile): only the loader's cost differs."""
+    import statistics
+
+    import jax
+
+    from pmjax.data import GrainLoader
+    from pmjax.model import build_model
+    from pmjax.train import Trainer, shard_batch
+
+    loader = GrainLoader(ds, cfg, seed=0, shuffle=True, rank=0, world=1, num_workers=workers,
+                         epochs=10_000)
+    resident = next(iter(loader.epoch(0)))
+    shape = (resident["x_valid"].shape[2], resident["lane_valid"].shape[2])
+    trainer = Trainer(build_model(cfg, seed=0), cfg, len(loader))
+    rng = jax.random.key(0, impl="rbg")
+    jax.block_until_ready(trainer.step(resident, rng))      # compile
+    feed = (b for e in range(1, 10_000) for b in loader.epoch(e)
+            if (b["x_valid"].shape[2], b["lane_valid"].shape[2]) == shape)
+    times = {"resident": [], "loader": []}
+    for _ in range(blocks):
+        for kind in ("resident", "loader"):
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                batch = resident if kind == "resident" else next(feed)
+                trainer.state, metrics = trainer.train_step(
+                    trainer.state, shard_batch(batch, trainer.mesh), rng)
+                jax.block_until_ready(metrics)
+                times[kind].append(time.perf_counter() - t0)
+    loader.close()
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {"workers": workers, "steps_each": len(times["loader"]),
+            "resident_step_s": med["resident"], "loader_step_s": med["loader"],
+            "loader_over_resident": med["loader"] / med["resident"]}
+
+
 def bench_loader(data: str | Path, config: str = "demo", workers: int = 2,
                  batch: int | None = None, epochs: int = 4, rounds: int = 2,
-                 loaders=LOADERS, split: str = "train") -> dict:
+                 loaders=LOADERS, split: str = "train", train_steps: int = 0) -> dict:
     """The figures of the module doc, as a dict (JSON-ready)."""
     import dataclasses
 
@@ -110,6 +149,8 @@ def bench_loader(data: str | Path, config: str = "demo", workers: int = 2,
         if one and w and workers > 1:
             res["loaders"][f"{kind}/{workers}"]["scaling_vs_1"] = \
                 w["samples_per_s"] / one["samples_per_s"] / workers
+    if train_steps:
+        res["train_step"] = train_step_overhead(ds, cfg, workers, train_steps)
     res["load_after"] = os.getloadavg()[0]
     fastest = max(res["loaders"].items(), key=lambda kv: kv[1]["samples_per_s"])
     res["samples_per_s"] = fastest[1]["samples_per_s"]
@@ -127,6 +168,11 @@ def format_loader_bench(res: dict) -> str:
         extra = f", {r['scaling_vs_1']:.2f}x linear vs 1 worker" if "scaling_vs_1" in r else ""
         lines.append(f"  {key:<10} {r['samples_per_s']:8.0f} samples/s (first epoch "
                      f"{r['first_epoch_s']:.2f} s{extra})")
+    if "train_step" in res:
+        t = res["train_step"]
+        lines.append(f"  pmjax train step: {t['loader_step_s'] * 1e3:.1f} ms fed by Grain "
+                     f"({t['workers']} workers) vs {t['resident_step_s'] * 1e3:.1f} ms on a "
+                     f"resident batch: {t['loader_over_resident']:.3f}x")
     lines.append(f"samples_per_s {res['samples_per_s']:.0f} ({res['fastest']})")
     return "\n".join(lines)
 
@@ -142,6 +188,9 @@ def add_loader_parser(sub) -> None:
     p.add_argument("--rounds", type=int, default=2, help="interleaved rounds (default 2)")
     p.add_argument("--loaders", default=",".join(LOADERS),
                    help=f"comma-separated subset of {','.join(LOADERS)}")
+    p.add_argument("--train-steps", type=int, default=0, metavar="K",
+                   help="also time pmjax train steps fed by Grain against a resident batch, "
+                        "in alternating blocks of K (compiles the preset's step; default off)")
     p.add_argument("--json", type=Path, default=None, help="write the results as JSON")
 
 
@@ -152,7 +201,7 @@ def run_loader_bench(args) -> int:
         from pmcore.errors import UserError
         raise UserError(f"--loaders: unknown {bad} (choose from {', '.join(LOADERS)})")
     res = bench_loader(args.data, args.config, args.workers, args.batch, args.epochs,
-                       args.rounds, loaders)
+                       args.rounds, loaders, train_steps=args.train_steps)
     print(format_loader_bench(res))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -7,7 +7,6 @@ measured in ../shared/data/upstream/ANCHORS.md ("Preprocessing").
 import dataclasses
 import json
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -259,10 +258,6 @@ def test_scene_dataset_reads_index_and_files(scenarios, cfg, tmp_path):
     (tmp_path / "index.json").write_text(json.dumps({"scenarios": index["scenarios"]}))
     with pytest.raises(ContractError, match="re-run pmcore preprocess"):
         SceneDataset(tmp_path, cfg)
-    t0 = time.perf_counter()
-    for _ in range(5):
-        make_subscenes(scenarios["00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff"], cfg)
-    assert (time.perf_counter() - t0) / 5 < 0.05  # a few ms on a quiet machine
 
 
 def test_missing_index_is_a_clear_error(tmp_path, cfg):

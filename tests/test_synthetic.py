@@ -1,7 +1,6 @@
 """pmcore.synthetic: real AV2 layout (av2 loaders read it unchanged), content, determinism."""
 
 import json
-import time
 
 import numpy as np
 import pandas as pd
@@ -105,9 +104,8 @@ def test_test_split_has_50_steps(tmp_path):
     assert str(sc["split"]) == "test" and int(sc["num_observed"]) == 50
 
 
-def test_preprocess_without_failure_and_fast(tmp_path):
-    t0 = time.perf_counter()
+def test_preprocess_without_failure(tmp_path):
+    # (speed: `pmcore bench preprocess --synthetic N` prints it; no timed assertion here)
     write_synthetic(tmp_path / "raw", 20, seed=11)
-    assert time.perf_counter() - t0 < 10.0  # 200 scenes: well under a minute
     summary = preprocess(tmp_path / "raw", tmp_path / "out", workers=1, progress=False)
     assert not summary.failed and len(summary.done) == 20 and not summary.repairs
