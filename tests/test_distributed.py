@@ -140,7 +140,11 @@ def test_pmjax_train_command_on_two_processes(tmp_path):
     assert [(r["split"], r["step"]) for r in multi] == [(r["split"], r["step"]) for r in single]
     assert [r["step"] for r in single if r["split"] == "train"] == [1, 2]
     for a, b in zip(single, multi):
+        # step 1 at 1e-5; after it 1e-3: the processes' rows reach the global batch in another
+        # order than the single process's (0 2 1 3), and AdamW maps the float-order
+        # differences of near-zero gradients to lr-sized updates (test_jax_sharded)
+        tol = 1e-5 if a["step"] == 1 and a["split"] == "train" else 1e-3
         for k in ("loss", "grad_norm", "minADE6", "minFDE6", "val_loss"):
             if k in a:
-                assert abs(a[k] - b[k]) <= 1e-5 * max(1.0, abs(a[k])), (a["step"], k, a[k], b[k])
+                assert abs(a[k] - b[k]) <= tol * max(1.0, abs(a[k])), (a["step"], k, a[k], b[k])
     assert (tmp_path / "multi" / "metrics.json").is_file()
