@@ -25,13 +25,15 @@ if [[ "$DRY" == 1 ]]; then
   export JAX_PLATFORMS=cpu
   TDEV=cpu
   STEPS=2
+  SCALE=${LIMIT_SCALE:-5}  # XLA compiles minutes per step on a small CPU: longer limits
 else
   TDEV=cuda
   STEPS=8
+  SCALE=${LIMIT_SCALE:-1}
 fi
 
 step() {  # step NAME SECONDS CMD...: runs CMD with a time limit, logs, records failure
-  local name=$1 limit=$2
+  local name=$1 limit=$(($2 * SCALE))
   shift 2
   local t0=$SECONDS
   echo "== $name: $*" | tee -a "$LOG"
