@@ -278,7 +278,7 @@ def forward_rows(t, j, batch: dict, tols: dict[str, float],
     for g in range(G):
         fr = {k: v[g] for k, v in arrays.items()}
         with torch.no_grad():
-            tout, tmem = t(fr, tmem, train=False, taps=True)
+            tout, tmem = t(fr, tmem, taps=True)
         jout, jmem = _jax_forward()(j, {k: jnp.asarray(v) for k, v in fr.items()}, jmem)
         tt, jt = dict(tout.pop("taps")), dict(jout.pop("taps"))
         names = list(tt) + [k for k in jt if k not in tt]

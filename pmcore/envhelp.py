@@ -8,11 +8,6 @@ ENV_VARS = {
     "PM_MALLOC_TUNE": ("=0", "leave glibc's malloc (and pmjax's CPU dispatch) alone; default: "
                               "freed memory stays in the process and pmjax runs CPU programs on "
                               "the calling thread (pmcore/malloc.py, pmjax/host.py)"),
-    "PM_PREPACK": ("=0", "do not keep pmtorch's frozen matrices pre-packed for oneDNN on CPU "
-                          "(bfloat16 always, float32 for few-row products; pmtorch/packing.py)"),
-    "PM_PACK_BUCKETS": ("=1", "pmtorch pads its packed rows (the frozen block's tokens, the "
-                               "encoders' valid rows) to pmcore.batching.pack_sizes, as it does by "
-                               "default on an Ascend NPU (=0 turns that off)"),
     "TORCH_DEVICE_BACKEND_AUTOLOAD": ("", "set to 0 by `import pmtorch` when torch-npu is "
                                           "installed, so that `import torch` works without "
                                           "Huawei's CANN"),

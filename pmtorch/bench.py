@@ -23,7 +23,7 @@ from pmcore.contract import frame, model_arrays
 
 from .model import build_model, to_tensors
 from .optim import make_optimizer
-from .packing import fast_llm
+from .fast import fast_llm
 from .train import DistInfo, train_step, wrap_model
 
 __all__ = ["run_bench", "set_threads", "matmul_gflops", "matmul_size", "llm_block_bench"]
@@ -68,8 +68,8 @@ def _llm_input(cfg, frame_arrays: dict, seed: int = 0):
 
 
 def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
-    """Times the frozen block alone (no grad) on a frame's token grid, three ways: the model's
-    LLMStack (bf16 by autocast), the fast forward on the padded grid, and packed.
+    """Times the frozen block alone (no grad) on a frame's token grid, two ways: the reference
+    LLMStack on the padded grid and pmtorch.fast's packed forward (bf16 by autocast).
 
     Each: {"ms_p50", "gflop" (executed, analytic), "gflops_per_s", "useful_gflops_per_s"
     (FLOPs of real tokens with per-scene attention / time)}.
@@ -90,12 +90,13 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
                 h = layer(h, kv_valid=kv)
             stack.norm(h)
 
+    def packed():
+        with llm_autocast("cpu", cfg.llm.compute_dtype):
+            fast_llm(stack, x, kv)
+
     ways_wanted = ways
     ways = {"model": (base, pb.llm_flops(cfg.llm, B * S, B * S * S)),
-            "fast_padded": (lambda: fast_llm(stack, x, kv, pack_tokens=False),
-                            pb.llm_flops(cfg.llm, B * S, B * S * S)),
-            "fast_packed": (lambda: fast_llm(stack, x, kv, pack_tokens=True),
-                            pb.llm_flops(cfg.llm, T, B * S * S))}  # attention on the grid
+            "fast_packed": (packed, pb.llm_flops(cfg.llm, T, B * S * S))}  # attention on the grid
     out = {}
     with torch.no_grad():
         for name, (fn, flops) in ways.items():
@@ -108,9 +109,8 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
 
 
 def _use_fast_llm(model, cfg) -> bool:
-    """Whether the model's LLMStack runs packing.fast_llm (llm.pack_tokens; pmtorch.llm routes it)."""
-    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
-                getattr(model.llm, "handles_pack_tokens", False))
+    """Whether the model runs pmtorch.fast's packed block (model.fast and llm.pack_tokens)."""
+    return bool(cfg.llm.enabled and cfg.model.fast and cfg.llm.pack_tokens)
 
 
 def _latency_fns(model, arrays: dict):

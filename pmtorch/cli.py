@@ -380,7 +380,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     (pmcore.replay imports av2 and through it torch: `--help` and the other commands stay
     fast)."""
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
-                                epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS",
+                                epilog=environment_help("PM_MALLOC_TUNE",
                                                         "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
                                                         "TORCH_DEVICE_BACKEND_AUTOLOAD",
                                                         "PM_DEBUG"),

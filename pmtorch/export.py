@@ -8,9 +8,9 @@ memory (`new_<key>`), which the caller feeds back as the next step's `mem_<key>`
 agent and lane counts N and M are dynamic axes (`--static N,M` writes fixed shapes instead).
 A JSON manifest `<out stem>.json` names inputs, outputs, dtypes and axes.
 
-The export runs the model with `model.pack_encoders` and `llm.pack_tokens` off: their
-data-dependent row gathers do not trace to a graph, and the every-slot / padded-grid forms give
-the same values (tests/test_torch_model.py, tests/test_pack_tokens.py).
+The export traces the reference tree (`model.fast = false`): the fast paths' data-dependent row
+gathers do not trace to a graph, and the reference gives the same values
+(tests/test_fast_paths.py).
 """
 
 from __future__ import annotations
@@ -47,9 +47,8 @@ _OUTPUT_AXES = {"y_hat": "K F 2", "pi": "K", "y_hat_others": "N1 F 2"}
 
 
 def graph_config(cfg: Config) -> Config:
-    """cfg with the data-dependent row packing off (the same outputs, static row counts)."""
-    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, pack_encoders=False),
-                               llm=dataclasses.replace(cfg.llm, pack_tokens=False))
+    """cfg with the fast paths off (the reference tree: the same outputs, static row counts)."""
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, fast=False))
 
 
 def graph_model(model: PanguMotion) -> PanguMotion:
@@ -193,7 +192,7 @@ def export_onnx(model: PanguMotion, out: str | Path, static: tuple[int, int] | N
                     **{f"new_{k}": spec(_MEMORY_AXES[k], mem_dtype.get(k, "float32"))
                        for k in MEMORY_KEYS}},
         "feed_back": {f"new_{k}": f"mem_{k}" for k in MEMORY_KEYS},
-        "graph_config": {"model.pack_encoders": False, "llm.pack_tokens": False},
+        "graph_config": {"model.fast": False},
     }
     paths["manifest"].write_text(json.dumps(manifest, indent=1) + "\n")
     return manifest

@@ -2,7 +2,7 @@
 
 Input (n, P, C_in) with channels [x - cx, y - cy, valid]; output (n, D). n = B*M lane rows,
 padded lanes included; which of them count toward the BatchNorm statistics is the caller's
-`mult` (pmcore.masks.lane_bn_mask: upstream's rows by default).
+`weight` (pmcore.masks.lane_bn_mask: upstream's rows by default).
 """
 
 from __future__ import annotations
@@ -27,8 +27,8 @@ class PointMlp(nn.Module):
         self.norm = BatchNorm(hidden, eps=eps, momentum=momentum)
         self.fc2 = nn.Linear(hidden, c_out)
 
-    def forward(self, x, shared=None, mult=None):
-        """x (n, P, I) -> (n, P, O). mult (n,): lane i counts mult[i] times in the BatchNorm
+    def forward(self, x, shared=None, weight=None):
+        """x (n, P, I) -> (n, P, O). weight (n,): lane i counts weight[i] times in the BatchNorm
         statistics (see LaneEncoder). shared (n, I_s): per-lane features that upstream
         broadcasts over P and concatenates before x; fc1's weight columns are split so that
         `shared @ W[:, :I_s]^T` is computed once per lane instead of once per point (the same
@@ -41,9 +41,9 @@ class PointMlp(nn.Module):
             per_lane = F.linear(shared, w[:, :d_s], self.fc1.bias)   # (n, hidden)
             h = F.linear(x, w[:, d_s:]) + per_lane[:, None]          # (n, P, hidden)
         h = h.reshape(n * p, -1)                                    # (n*P, hidden)
-        if mult is not None:
-            mult = mult.repeat_interleave(p)                        # (n*P,) per point
-        h = F.relu(self.norm(h, mult)).reshape(n, p, -1)           # (n, P, hidden)
+        if weight is not None:
+            weight = weight.repeat_interleave(p)                    # (n*P,) per point
+        h = F.relu(self.norm(h, weight)).reshape(n, p, -1)         # (n, P, hidden)
         return self.fc2(h)
 
 
@@ -56,11 +56,11 @@ class LaneEncoder(nn.Module):
         self.first_conv = PointMlp(cfg.lane_in_chans, 128, 256, m, e)
         self.second_conv = PointMlp(512, 256, cfg.embed_dim, m, e)
 
-    def forward(self, x: torch.Tensor, mult: torch.Tensor | None = None) -> torch.Tensor:
-        """x (n, P, C_in) -> (n, D). mult (n,): lane i stands for mult[i] identical lanes in
+    def forward(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """x (n, P, C_in) -> (n, D). weight (n,): lane i stands for weight[i] identical lanes in
         the BatchNorm statistics (in training; the output rows are per lane either way)."""
-        h = self.first_conv(x, mult=mult)                           # (n, P, 256)
+        h = self.first_conv(x, weight=weight)                       # (n, P, 256)
         g = h.max(dim=1).values                                     # (n, 256)
         # upstream: second_conv(cat([broadcast(g), h], -1)); g's part of fc1 once per lane
-        h = self.second_conv(h, shared=g, mult=mult)               # (n, P, D)
+        h = self.second_conv(h, shared=g, weight=weight)            # (n, P, D)
         return h.max(dim=1).values                                  # (n, D)

@@ -112,16 +112,22 @@ class Attention(nn.Module):
 
     def forward(self, x, kv=None, kv_valid=None, mask=None):
         kv = x if kv is None else kv
-        b, sq, _ = x.shape
-        sk = kv.shape[1]
+        out = self.attend(self.q_proj(x), self.k_proj(kv), self.v_proj(kv), kv_valid, mask)
+        return dropout(self.out_proj(out), self.proj_drop, self.training)
+
+    def attend(self, q, k, v, kv_valid=None, mask=None):
+        """The attention between projections: q (B, Sq, Hq*Dh), k, v (B, Sk, Hkv*Dh) ->
+        (B, Sq, Hq*Dh), the input of out_proj. kv_valid, mask as in forward."""
+        b, sq, _ = q.shape
+        sk = k.shape[1]
         hq, hkv, dh = self.num_heads, self.num_kv_heads, self.head_dim
         r = hq // hkv
         # GQA without repeating K/V: the r query heads of KV head g are stacked along the
         # query axis, (B, Hkv, r*Sq, Dh), which is (B, Hq, Sq, .) in memory (head g*r + j).
-        q = self.q_proj(x).view(b, sq, hkv, r, dh).permute(0, 2, 3, 1, 4)  # (B, Hkv, r, Sq, Dh)
+        q = q.view(b, sq, hkv, r, dh).permute(0, 2, 3, 1, 4)       # (B, Hkv, r, Sq, Dh)
         q = q.reshape(b, hkv, r * sq, dh) * self.scale              # scaled before the scores
-        k = self.k_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)    # (B, Hkv, Sk, Dh)
-        v = self.v_proj(kv).view(b, sk, hkv, dh).transpose(1, 2)
+        k = k.view(b, sk, hkv, dh).transpose(1, 2)                  # (B, Hkv, Sk, Dh)
+        v = v.view(b, sk, hkv, dh).transpose(1, 2)
         scores = torch.matmul(q, k.transpose(-1, -2)).view(b, hq, sq, sk)  # (B, Hq, Sq, Sk)
         allowed = None
         if kv_valid is not None:
@@ -143,8 +149,7 @@ class Attention(nn.Module):
             probs = probs * any_key.to(probs.dtype)
         probs = dropout(probs, self.attn_drop, self.training)
         out = torch.matmul(probs.view(b, hkv, r * sq, sk), v)        # (B, Hkv, r*Sq, Dh)
-        out = out.view(b, hkv, r, sq, dh).permute(0, 3, 1, 2, 4).reshape(b, sq, hq * dh)
-        return dropout(self.out_proj(out), self.proj_drop, self.training)
+        return out.view(b, hkv, r, sq, dh).permute(0, 3, 1, 2, 4).reshape(b, sq, hq * dh)
 
 
 class Block(nn.Module):
@@ -178,15 +183,14 @@ class BatchNorm(nn.BatchNorm1d):
     sync: bool = False
     sync_group = None  # a process group of its own, apart from DDP's gradient all-reduces
 
-    def forward(self, x: torch.Tensor, mult: torch.Tensor | None = None) -> torch.Tensor:
-        """x (n, C). mult (n,), training only: row i stands for mult[i] identical rows in the
-        statistics (0 leaves it out; the lane encoder passes the rows pmcore.masks.lane_bn_mask
-        counts, and one all-zero lane for every counted all-zero lane, `pmtorch.model`); the
-        same mean and variance as the rows repeated."""
+    def forward(self, x: torch.Tensor, weight: torch.Tensor | None = None) -> torch.Tensor:
+        """x (n, C). weight (n,), training only: row i stands for weight[i] identical rows in
+        the statistics (0 leaves it out; the lane encoder passes the rows
+        pmcore.masks.lane_bn_mask counts); the same mean and variance as the rows repeated."""
         import torch.distributed as dist
 
         sync = self.sync and self.training and dist.is_available() and dist.is_initialized()
-        if not self.training or (mult is None and not sync):
+        if not self.training or (weight is None and not sync):
             return super().forward(x)
         if sync:
             import warnings
@@ -200,18 +204,18 @@ class BatchNorm(nn.BatchNorm1d):
         else:
             def reduce(t):
                 return t
-        if mult is None:
+        if weight is None:
             n = torch.full((1,), float(x.shape[0]), device=x.device, dtype=x.dtype)
             s = x.sum(0)
         else:
-            w = mult.to(x.dtype)
+            w = weight.to(x.dtype)
             n, s = w.sum(0, keepdim=True), w @ x                              # GEMV: one pass
         stats = reduce(torch.cat([s, n]))                                    # (C + 1,)
         count = stats[-1].detach()
         safe = count.clamp_min(1)                                            # no counted row: 0, not NaN
         mean = stats[:-1] / safe                                             # (C,)
         d = x - mean
-        d2 = (d * d).sum(0) if mult is None else w @ (d * d)
+        d2 = (d * d).sum(0) if weight is None else w @ (d * d)
         var = reduce(d2) / safe                                              # biased, (C,)
         with torch.no_grad():
             m = self.momentum

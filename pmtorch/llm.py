@@ -74,8 +74,8 @@ class DecoderLayer(nn.Module):
 
 class LLMStack(nn.Module):
     """layers[j] then the unit RMSNorm `norm` (weight fixed at ones). Frozen: requires_grad
-    is False for every parameter, and `train()` keeps it in eval mode. With llm.pack_tokens
-    only the real tokens are computed (pmtorch.packing.fast_llm; padded rows come out zero)."""
+    is False for every parameter, and `train()` keeps it in eval mode. Its fast drop-in, on
+    packed real tokens (llm.pack_tokens), is pmtorch.fast.llm.fast_llm."""
 
     def __init__(self, cfg: LLMConfig):
         super().__init__()
@@ -89,20 +89,10 @@ class LLMStack(nn.Module):
     def train(self, mode: bool = True):
         return super().train(False)
 
-    handles_pack_tokens = True  # llm.pack_tokens: the packed forward of pmtorch.packing
-
     def forward(self, x, kv_valid=None, taps=None, n_query=None):
         """x (B, S, H), kv_valid (B, S) -> (B, S, H). n_query: only the outputs of the first
         n_query tokens are read (the agents, when the sub-scene's memory is not needed): the
         last layer computes those as queries, every token stays a key, rows >= n_query are 0."""
-        if self.cfg.pack_tokens:
-            from .packing import fast_llm
-
-            wanted = None
-            if n_query is not None:
-                wanted = torch.zeros(x.shape[:2], dtype=torch.bool, device=x.device)
-                wanted[:, :n_query] = True
-            return fast_llm(self, x, kv_valid, pack_tokens=True, taps=taps, query_valid=wanted)
         S, last = x.shape[1], len(self.layers) - 1
         for j, layer in enumerate(self.layers):
             x = layer(x, kv_valid=kv_valid, n_query=n_query if j == last else None)

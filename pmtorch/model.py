@@ -13,11 +13,11 @@ import numpy as np
 import torch
 from torch import nn
 
-from pmcore.batching import pack_size
 from pmcore.config import Config
 from pmcore.llm_weights import resolve_llm_weights
 from pmcore.masks import lane_bn_mask, last_lane_slot
 
+from . import fast
 from .agent_encoder import AgentEncoder
 from .decoder import DensePredictor, MultimodalDecoder, PredictionHead
 from .device import llm_autocast
@@ -25,7 +25,6 @@ from .init import init_weights
 from .lane_encoder import LaneEncoder
 from .layers import Block, Mlp
 from .llm import LLMStack
-from .packing import Rows, bucketed_rows, pack_plan, unpack
 from .stream import InteractionModule
 
 __all__ = ["PanguMotion", "build_model", "to_tensors", "rotation", "Forecaster"]
@@ -102,28 +101,6 @@ class PanguMotion(nn.Module):
     def frozen_parameters(self):
         return [p for p in self.parameters() if not p.requires_grad]
 
-    def _lanes(self, lane_in: torch.Tensor, counted: torch.Tensor,
-               bucketed: bool = False) -> torch.Tensor:
-        """The lane encoder on (n, P, C) rows -> (n, D), all-zero rows (padded lanes) encoded
-        once: one zero row standing, in the BatchNorm statistics, for every counted all-zero
-        row (`counted` (n,), pmcore.masks.lane_bn_mask), its output copied to each of them.
-        Every point of an all-zero lane is the same, so these are the statistics and outputs
-        of encoding all n rows with those counts. bucketed: the R + 1 rows padded to
-        `pack_size(R + 1, n)` with zero rows of multiplicity 0 (outputs dropped)."""
-        n, P, C = lane_in.shape
-        nonzero = lane_in.ne(0).flatten(1).any(1)                                 # (n,)
-        rows = nonzero.nonzero().squeeze(1)                                       # (R,)
-        R = rows.numel()
-        w = counted.to(lane_in.dtype)                                             # (n,)
-        if R == n or R == 0:
-            return self.lane_embed(lane_in, mult=w)
-        extra = pack_size(R + 1, n) - R if bucketed else 1                      # zero rows
-        x = torch.cat([lane_in.index_select(0, rows), lane_in.new_zeros(extra, P, C)])
-        mult = torch.cat([w.index_select(0, rows), (w * ~nonzero).sum(0, keepdim=True),
-                          w.new_zeros(extra - 1)])                                # (R + extra,)
-        y = self.lane_embed(x, mult=mult)                                       # (R + extra, D)
-        return y[R:R + 1].repeat(n, 1).index_copy(0, rows, y[:R])
-
     def _lane_bn_rows(self, lane_key_valid: torch.Tensor) -> tuple[torch.Tensor, int]:
         """(counted (B*M,) bool, extra): the lane slots the BatchNorm statistics count
         (pmcore.masks.lane_bn_mask) and the number of all-zero lanes to add to them.
@@ -146,13 +123,13 @@ class PanguMotion(nn.Module):
         g = int(last.item())
         return lane_bn_mask(lane_key_valid, rule, last=g).reshape(B * M), B * max(0, g - M)
 
-    def forward(self, frame: dict, memory: dict | None = None, train: bool | None = None,
-                taps: bool = False, need_memory: bool = True):
+    def forward(self, frame: dict, memory: dict | None = None, taps: bool = False,
+                need_memory: bool = True):
         """-> (outputs, new memory). need_memory=False (the last frame of a clip): the new
         memory is None, and the frozen block's last layer computes only the N agent tokens the
-        heads read (lane tokens are keys only)."""
-        if train is not None:
-            self.train(train)
+        heads read (lane tokens are keys only). Training or eval is the module's mode (the
+        caller's `train()` / `eval()`). With model.fast the encoders and the frozen block run
+        their pmtorch.fast drop-ins (the same values)."""
         dev, dt = self.actor_type_embed.device, self.actor_type_embed.dtype
         f = {k: (v.to(dt) if v.is_floating_point() else v)
              for k, v in to_tensors(frame, dev).items()}
@@ -164,6 +141,8 @@ class PanguMotion(nn.Module):
         cfg = self.cfg
         B, N, T = f["x_valid"].shape
         M, P = f["lane_valid"].shape[1:]
+        packed = cfg.model.fast and cfg.model.pack_encoders
+        bucketed = fast.bucketed(cfg.model.pack_buckets, dev)
 
         # Agent history (B, N, T, 4) -> (B*N, 4, T) -> (B, N, D), zero for padded agents.
         x_valid = f["x_valid"].to(dt)
@@ -171,12 +150,8 @@ class PanguMotion(nn.Module):
                           x_valid[..., None]], dim=-1)
         hist = hist.reshape(B * N, T, -1).transpose(1, 2)
         a_valid = f["x_key_valid"]
-        pack = cfg.model.pack_encoders
-        bucketed = pack and bucketed_rows(dev)   # on an NPU: row counts from pack_sizes only
-        rows = pack_plan(a_valid)[0] if pack else None
-        if rows is not None and rows.numel():   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
-            sel = Rows(rows, B * N, bucketed)
-            actor = unpack(self.hist_embed(hist.index_select(0, sel.gather)), sel.scatter, B, N)
+        if packed:   # only the valid agents are encoded (UPSTREAM_SPEC B.2)
+            actor = fast.encode_agents(self.hist_embed, hist, a_valid, bucketed)
         else:
             actor = self.hist_embed(hist).view(B, N, -1) * a_valid[..., None].to(dt)
         tap("hist_embed", actor)
@@ -187,11 +162,14 @@ class PanguMotion(nn.Module):
         lane_in = torch.cat([f["lane_positions"] * l_valid - f["lane_centers"][:, :, None],
                              l_valid], dim=-1).reshape(B * M, P, -1)
         counted, extra = self._lane_bn_rows(f["lane_key_valid"])                   # (B*M,), int
-        if extra:   # zero lanes other processes' batches pad to: one row of that multiplicity
+        weight = counted.to(dt)
+        if extra:   # zero lanes other processes' batches pad to: one row of that weight
             lane_in = torch.cat([lane_in, lane_in.new_zeros(1, P, lane_in.shape[-1])])
-            counted = torch.cat([counted.to(dt), counted.new_full((1,), extra, dtype=dt)])
-        lane = self._lanes(lane_in, counted, bucketed) if pack else \
-            self.lane_embed(lane_in, mult=counted.to(dt))
+            weight = torch.cat([weight, weight.new_full((1,), extra)])
+        if packed:   # the non-zero lanes and one all-zero lane standing for the others
+            lane = fast.encode_lanes(self.lane_embed, lane_in, weight, bucketed)
+        else:
+            lane = self.lane_embed(lane_in, weight=weight)
         lane = lane[:B * M].view(B, M, -1)
         tap("lane_embed", lane)
 
@@ -233,9 +211,14 @@ class PanguMotion(nn.Module):
         if cfg.llm.enabled:
             h = self.llm_in(x)
             tap("llm_in", h)
+            n_query = None if need_memory else N                # last frame: agents only
             with llm_autocast(dev, cfg.llm.compute_dtype):
-                h = self.llm(h, kv_valid=key_valid, taps=t if taps else None,
-                             n_query=None if need_memory else N)  # last frame: agents only
+                if cfg.model.fast and cfg.llm.pack_tokens:       # the real tokens only
+                    h = fast.fast_llm(self.llm, h, key_valid, t if taps else None, n_query,
+                                      bucketed)
+                else:
+                    h = self.llm(h, kv_valid=key_valid, taps=t if taps else None,
+                                 n_query=n_query)
             h = h.to(dt)
             tap("llm", h)
             h = self.llm_out(h)
@@ -325,8 +308,9 @@ class Forecaster:
     def step(self, frame: dict) -> dict:
         """frame arrays (B, ...) -> outputs y_hat (B, K, F, 2), pi (B, K), y_hat_others
         (B, N - 1, F, 2) as tensors; the memory moves on to this frame."""
+        self.model.eval()
         with torch.inference_mode():
-            out, self.memory = self.model(frame, self.memory, train=False)
+            out, self.memory = self.model(frame, self.memory)
         self.frames_seen += 1
         return out
 

@@ -25,19 +25,19 @@ def test_every_variable_read_is_in_the_help():
     from pmtorch.cli import build_parser as pmtorch_parser
 
     read = _read_by_the_code()
-    assert {"PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS"} <= read     # the scan works
+    assert {"PM_MALLOC_TUNE", "PM_DEBUG"} <= read                        # the scan works
     assert read <= set(ENV_VARS), f"undocumented: {sorted(read - set(ENV_VARS))}"
     helps = {"pmtorch": pmtorch_parser().format_help(), "parity": parity_parser().format_help(),
              "pmjax": pmjax_parser().format_help()}
     for name in read:
         assert any(f"  {name}=" in h for h in helps.values()), name
-    assert "PM_PACK_BUCKETS=1" in helps["pmtorch"] and "PM_MALLOC_TUNE=0" in helps["pmjax"]
+    assert "PM_MALLOC_TUNE=0" in helps["pmtorch"] and "PM_MALLOC_TUNE=0" in helps["pmjax"]
     assert "PMJAX_COMPILE_CACHE" in read                                  # named through a constant
     for name in ("PMJAX_COMPILE_CACHE=DIR", "JAX_COORDINATOR_ADDRESS=HOST:PORT"):
         assert f"  {name}" in helps["pmjax"], name
     # the text is wrapped, indented under its name, not lost
-    text = environment_help("PM_PACK_BUCKETS", width=40)
-    assert text.splitlines()[1] == "  PM_PACK_BUCKETS=1"
+    text = environment_help("PM_MALLOC_TUNE", width=40)
+    assert text.splitlines()[1] == "  PM_MALLOC_TUNE=0"
     body = " ".join(line.strip() for line in text.splitlines()[2:])
-    assert body == ENV_VARS["PM_PACK_BUCKETS"][1]
+    assert body == ENV_VARS["PM_MALLOC_TUNE"][1]
     assert max(len(line) for line in text.splitlines()[2:]) <= 40

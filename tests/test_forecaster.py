@@ -100,7 +100,7 @@ def test_online_stream_equals_the_training_clip(cfg, twins_pair, online_frames):
         assert {k: v.shape for k, v in ref_frame.items()} == \
             {k: v.shape for k, v in fr.arrays.items()}
         with torch.no_grad():
-            want, memory = model(ref_frame, memory, train=False)
+            want, memory = model(ref_frame, memory)
         got = fc.step(fr.arrays)
         assert _max_err(_np(got), _np(want)) <= TOL, f"frame {g}"
         if g == 0:

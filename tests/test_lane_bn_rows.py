@@ -75,7 +75,7 @@ def test_lane_encoder_statistics_count_the_weighted_rows_in_both_twins():
             jl = getattr(getattr(j, name), part)
             jl.kernel[...] = jnp.asarray(lin.weight.detach().numpy().T)
             jl.bias[...] = jnp.asarray(lin.bias.detach().numpy())
-    yt = t(torch.from_numpy(x), mult=torch.from_numpy(w))
+    yt = t(torch.from_numpy(x), weight=torch.from_numpy(w))
     yj = j(jnp.asarray(x), train=True, weight=jnp.asarray(w))
     np.testing.assert_allclose(np.asarray(yj), yt.detach().numpy(), atol=2e-5)
     h = x.reshape(-1, 3) @ t.first_conv.fc1.weight.detach().numpy().T + t.first_conv.fc1.bias.detach().numpy()
@@ -94,8 +94,8 @@ def test_lane_encoder_statistics_count_the_weighted_rows_in_both_twins():
     w_rep = np.concatenate([w, [1.0]]).astype(np.float32)
     t_a, t_b = TLane(cfg).train(), TLane(cfg).train()
     t_b.load_state_dict(t_a.state_dict())
-    ya = t_a(torch.from_numpy(x), mult=torch.from_numpy(w2))
-    yb = t_b(torch.from_numpy(x_rep), mult=torch.from_numpy(w_rep))[:len(x)]
+    ya = t_a(torch.from_numpy(x), weight=torch.from_numpy(w2))
+    yb = t_b(torch.from_numpy(x_rep), weight=torch.from_numpy(w_rep))[:len(x)]
     torch.testing.assert_close(ya, yb, rtol=1e-5, atol=1e-5)
 
 
@@ -113,10 +113,10 @@ def _torch_step(cfg, batch):
     return float(loss), stats, grad
 
 
-@pytest.mark.parametrize("pack", [True, False], ids=["pack_encoders", "every_slot"])
-def test_torch_train_step_independent_of_lane_padding(pack):
+@pytest.mark.parametrize("fast", [True, False], ids=["fast", "reference"])
+def test_torch_train_step_independent_of_lane_padding(fast):
     base = load_config("tiny", ["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
-                                "model.agent_drop_path=0.0", f"model.pack_encoders={str(pack).lower()}"])
+                                "model.agent_drop_path=0.0", f"model.fast={str(fast).lower()}"])
     batch = random_batch(base, B=2, seed=3)
     batch["lane_key_valid"][:, 0, 12:] = False     # no scene fills the last 4 slots: padding
     batch["lane_valid"][:, 0, 12:] = False

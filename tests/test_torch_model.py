@@ -263,56 +263,10 @@ def test_bfloat16_llm_block_close_to_float32():
     assert 0 < rel < 2e-2, rel
 
 
-@pytest.mark.parametrize("bucketed", [False, True])
-def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats(monkeypatch, bucketed):
-    """model.pack_encoders (the default) runs the agent encoder on the valid agents' rows only,
-    as upstream does, and the lane encoder on the non-zero lanes plus one all-zero lane that
-    stands for the padded ones; loss, outputs, trainable gradients and the BatchNorm running
-    statistics equal encoding every slot. Float64, so that summation order (threads) cannot
-    hide a wrong count behind float32 rounding (about 1e-5 of the lane inputs' scale).
-    bucketed (PM_PACK_BUCKETS=1, the NPU default): each encoder's rows padded to the smallest
-    of pack_sizes that holds them (agents 12 of 18 slots -> 16, lanes 14 + 1 of 21 -> 16), the
-    padding rows of multiplicity 0: the same values."""
-    from pmtorch.loss import clip_loss
-    monkeypatch.setenv("PM_PACK_BUCKETS", "1" if bucketed else "0")
-    cfgs = [tiny(*NO_DROP, "model.pack_encoders=false"), tiny(*NO_DROP)]
-    assert cfgs[1].model.pack_encoders
-    b = fake_batch(cfgs[0], B=3, N=6, M=7, n_valid=[6, 2, 4], m_valid=[7, 3, 4], seed=5)
-    G = cfgs[0].data.num_frames
-    res = []
-    for cfg in cfgs:
-        model = quiet_build(cfg).double().train()
-        rows = {"agents": [], "lanes": []}
-        model.hist_embed.register_forward_hook(lambda m, i, o: rows["agents"].append(i[0].shape[0]))
-        model.lane_embed.register_forward_hook(lambda m, i, o: rows["lanes"].append(i[0].shape[0]))
-        loss, _, out = clip_loss(model, b, cfg)
-        loss.backward()
-        bn = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
-        res.append((rows, loss, out, {n: p.grad for n, p in model.named_parameters()
-                                      if p.requires_grad}, bn))
-    (r0, l0, o0, g0, bn0), (r1, l1, o1, g1, bn1) = res
-    assert r0 == {"agents": [3 * 6] * G, "lanes": [3 * 7] * G}           # every slot
-    if bucketed:
-        assert r1 == {"agents": [16] * G, "lanes": [16] * G}
-    else:
-        assert r1 == {"agents": [6 + 2 + 4] * G, "lanes": [7 + 3 + 4 + 1] * G}
-    assert l0.dtype == torch.float64
-    torch.testing.assert_close(l0, l1, atol=1e-12, rtol=1e-12)
-    for k in ("y_hat", "pi", "y_hat_others"):
-        torch.testing.assert_close(o0[k], o1[k], atol=1e-10, rtol=1e-10)
-    assert g1["hist_embed.embed.weight"].abs().sum() > 0
-    assert g1["lane_embed.first_conv.fc1.weight"].abs().sum() > 0
-    for k in g0:
-        torch.testing.assert_close(g0[k], g1[k], atol=1e-10, rtol=1e-8, msg=k)
-    assert len(bn0) == 4
-    for k in bn0:
-        torch.testing.assert_close(bn0[k], bn1[k], atol=1e-10, rtol=1e-10, msg=k)
-
-
-def test_batchnorm_row_multiplicity_equals_repeated_rows():
-    """BatchNorm(x, mult): row i counts mult[i] times. In training the outputs, the input
+def test_batchnorm_row_weight_equals_repeated_rows():
+    """BatchNorm(x, weight): row i counts weight[i] times. In training the outputs, the input
     gradient (each copy's cotangent summed onto its row) and the running statistics equal
-    those of the rows repeated; in eval mult changes nothing."""
+    those of the rows repeated; in eval the weight changes nothing."""
     from pmtorch.layers import BatchNorm
     torch.manual_seed(0)
     x = torch.randn(6, 5, dtype=torch.float64)
@@ -331,7 +285,7 @@ def test_batchnorm_row_multiplicity_equals_repeated_rows():
     y_r = bn_r(x_r[src])                                            # the repeated rows
     (y_r * ct).sum().backward()
     bn_m, x_m = norm(), x.clone().requires_grad_()
-    y_m = bn_m(x_m, mult.double())
+    y_m = bn_m(x_m, weight=mult.double())
     ct_m = torch.zeros_like(x).index_add_(0, src, ct)
     (y_m * ct_m).sum().backward()
     torch.testing.assert_close(y_m[src], y_r)
@@ -340,26 +294,7 @@ def test_batchnorm_row_multiplicity_equals_repeated_rows():
     torch.testing.assert_close(bn_m.running_var, bn_r.running_var)
     assert not torch.allclose(bn_m.running_var, torch.ones(5, dtype=torch.float64))  # updated
     bn_m.eval()
-    torch.testing.assert_close(bn_m(x, mult.double()), bn_m(x))
-
-
-def test_pack_encoders_frame_without_valid_agents():
-    """A frame with no valid agent encodes every slot (nothing to gather) and gives the padded
-    path's values: zero agent features, finite outputs; the training-mode dropout mask of an
-    empty tensor is empty."""
-    from pmtorch.layers import keep_mask
-    assert keep_mask((0, 4, 30), 0.2).shape == (0, 4, 30)
-    cfg = tiny(*NO_DROP)
-    model = quiet_build(cfg).eval()
-    b = fake_batch(cfg, B=2, N=4, M=5, seed=6)
-    f = frame(b, 0)
-    f["x_key_valid"] = np.zeros_like(f["x_key_valid"])
-    with torch.no_grad():
-        out, _ = model(f, None, taps=True)
-        ref, _ = quiet_build(tiny(*NO_DROP, "model.pack_encoders=false")).eval()(f, None, taps=True)
-    assert torch.count_nonzero(out["taps"]["hist_embed"]) == 0
-    torch.testing.assert_close(out["y_hat"], ref["y_hat"])
-    assert torch.isfinite(out["y_hat"]).all()
+    torch.testing.assert_close(bn_m(x, weight=mult.double()), bn_m(x))
 
 
 @pytest.mark.parametrize("l_in,l_out", [(15, 30), (8, 15), (13, 25), (25, 50), (4, 9)])

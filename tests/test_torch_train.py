@@ -130,15 +130,15 @@ def _ddp_worker(rank, world, port, overrides, batch, out_path):
         torch.distributed.destroy_process_group()
 
 
-@pytest.mark.parametrize("pack", [True, False])
-def test_ddp_two_processes_equal_single_process(tmp_path, pack):
+@pytest.mark.parametrize("fast", [True, False])
+def test_ddp_two_processes_equal_single_process(tmp_path, fast):
     """DDP (gloo, synchronised BatchNorm, global others-loss count) on two halves of a batch
-    gives the single-process gradients of the whole batch, with the encoders packed (the
-    synchronised statistics then carry the padded lanes' multiplicity) and not. Float64: in
+    gives the single-process gradients of the whole batch, with pmtorch.fast's packed encoders
+    (the synchronised statistics then carry the padded lanes' weight) and the reference tree. Float64: in
     float32 the lane encoder's BatchNorm backward amplifies summation-order rounding to ~1e-3
     relative (the float64 run agrees to 1e-15), which would hide logic errors behind noise."""
     overrides = NO_DROPOUT + ["model.trajectory_stream=true",
-                              f"model.pack_encoders={str(pack).lower()}"]
+                              f"model.fast={str(fast).lower()}"]
     cfg = load_config("tiny", overrides)
     batch = fake_batch(cfg, B=4, N=5, M=7, n_valid=[5, 2, 4, 3], m_valid=[7, 3, 5, 6], seed=5)
     model = quiet_build(cfg).double()

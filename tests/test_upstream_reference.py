@@ -134,7 +134,7 @@ def eval_torch(model, frames):
     outs, mem = [], None
     with torch.no_grad():
         for f in frames:
-            out, mem = model(f, mem, train=False)
+            out, mem = model(f, mem)
             outs.append({**{k: v.double().numpy() for k, v in out.items()},
                          **{f"mem_{k}": v.double().numpy() for k, v in mem.items()}})
     return outs

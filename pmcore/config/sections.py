@@ -9,6 +9,8 @@ from pathlib import Path
 from ..errors import UserError
 from ..masks import LANE_BN_ROWS
 
+PACK_BUCKETS = ("auto", "on", "off")   # model.pack_buckets
+
 __all__ = ["ConfigError", "DataConfig", "ModelConfig", "LLMConfig", "TrainConfig", "EvalConfig",
            "Config", "CONFIG_DIR"]
 
@@ -145,20 +147,19 @@ class ModelConfig:
         per-frame collate adds, whatever `data.lane_bucket` pads beyond that; the train step
         then equals upstream's on any batch. "real": the real lanes only, so that the
         statistics do not depend on which scenes share a batch (not upstream's model).
-      pack_encoders: pmtorch encodes only the rows that differ (docs/PERFORMANCE.md, item 18):
-        the agent encoder runs on the valid agents only, as upstream does (padded agents get
-        zero features either way), and the lane encoder on the lanes with any non-zero input
-        plus one all-zero lane that stands, in the BatchNorm statistics and in the output, for
-        every all-zero (padded) lane of the batch. The same values as encoding every slot (to
-        float32 rounding); on the anchor batch about 35 % less agent encoder and 23 % less lane
-        encoder work. pmjax always encodes every slot (its shapes are static). On an Ascend
-        NPU, which compiles kernels per shape, pmtorch pads each encoder's rows to the
-        smallest of `pmcore.batching.pack_sizes` that holds them (padding rows dropped, of
-        multiplicity 0 in the statistics), as it does the frozen block's packed rows
-        (`PM_PACK_BUCKETS`, pmtorch.packing.bucketed_rows).
+      pack_encoders: with `fast`, pmtorch encodes only the rows that differ
+        (pmtorch.fast.encoders): the agent encoder runs on the valid agents only, as upstream
+        does (padded agents get zero features either way), and the lane encoder on the lanes
+        with any non-zero input plus one all-zero lane that stands, in the BatchNorm statistics
+        and in the output, for every all-zero (padded) lane of the batch. pmjax always encodes
+        every slot (its shapes are static).
       fast: run each twin's fast implementations (pmjax/fast/, pmtorch/fast/) in place of the
         reference modules they stand in for; false runs the reference tree alone. Both give the
         same outputs to float32 rounding.
+      pack_buckets: "auto" (on an Ascend NPU only), "on" or "off": pmtorch's packed row counts
+        (the encoders' rows, the frozen block's tokens) are padded to the smallest of
+        `pmcore.batching.pack_sizes` that holds them (padding rows dropped, of weight 0 in the
+        statistics), so that a device which compiles its kernels per shape meets a few counts.
     """
 
     embed_dim: int = 128
@@ -191,6 +192,7 @@ class ModelConfig:
     lane_bn_rows: str = "upstream"
     pack_encoders: bool = True
     fast: bool = True
+    pack_buckets: str = "auto"
 
     def __post_init__(self):
         _require("model", self, "positive", "embed_dim", "num_heads", "mlp_ratio", "num_modes",
@@ -204,6 +206,9 @@ class ModelConfig:
         if self.lane_bn_rows not in LANE_BN_ROWS:
             raise ConfigError(f"model.lane_bn_rows must be one of {list(LANE_BN_ROWS)}, got "
                               f"{self.lane_bn_rows!r}")
+        if self.pack_buckets not in PACK_BUCKETS:
+            raise ConfigError(f"model.pack_buckets must be one of {list(PACK_BUCKETS)}, got "
+                              f"{self.pack_buckets!r}")
         if self.agent_attention not in ("neighborhood", "full"):
             raise ConfigError(
                 f"model.agent_attention must be 'neighborhood' or 'full', got {self.agent_attention!r}")
@@ -236,8 +241,8 @@ class LLMConfig:
       rms_eps: RMSNorm epsilon (Pangu 1e-5, LLaMA 1e-6).
       num_source_layers: layers of the source model (layer indices must be below this).
       pack_tokens: the frozen block computes only the real tokens (packed) instead of the
-        padded (B, S) grid: the same outputs, loss and gradients on every real token within the
-        parity tolerances (tests/test_pack_tokens.py), 1.4x the train step on batches whose
+        padded (B, S) grid (pmtorch: with model.fast): the same outputs, loss and gradients on
+        every real token within the parity tolerances (tests/test_pack_tokens.py), 1.4x the train step on batches whose
         grid is 40 % padding (docs/PERFORMANCE.md). The padded rows of the memory differ
         (nothing reads them: they are masked as keys). Default true; false is the padded grid,
         which reproduces upstream's padded rows too (the narrow `tiny` and `demo` presets use

@@ -1,0 +1,183 @@
+"""Each twin's fast paths (pmtorch/fast/, pmjax/fast/) against its reference tree
+(`model.fast = false`): the same outputs, gradients and BatchNorm statistics."""
+
+from __future__ import annotations
+
+import types
+import warnings
+
+import numpy as np
+import pytest
+
+from pmcore.config import ConfigError, load_config
+
+NO_DROP = ["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
+           "model.agent_drop_path=0.0"]
+
+
+# --------------------------------------------------------------------------------- pmtorch
+def _torch_build(cfg):
+    from pmtorch.model import build_model
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")      # random frozen weights
+        return build_model(cfg, seed=0)
+
+
+def _torch_rows(model):
+    """Rows each encoder and the frozen block's k projection see, per call (forward hooks)."""
+    rows = {"agents": [], "lanes": [], "llm": []}
+    model.hist_embed.register_forward_hook(lambda m, i, o: rows["agents"].append(i[0].shape[0]))
+    model.lane_embed.register_forward_hook(lambda m, i, o: rows["lanes"].append(i[0].shape[0]))
+    k_proj = model.llm.layers[0].self_attn.k_proj
+    k_proj.register_forward_hook(lambda m, i, o: rows["llm"].append(tuple(i[0].shape[:-1])))
+    return rows
+
+
+@pytest.mark.parametrize("buckets", ["off", "on"])
+def test_torch_fast_train_step_equals_reference(buckets):
+    """model.fast (the default: packed encoders, llm.pack_tokens) against model.fast = false:
+    a three-frame clip loss (the last frame computes agent queries only), its outputs, every
+    trainable gradient and the BatchNorm running statistics (outputs: of the real agents; the
+    packed block leaves padded tokens zero, the padded grid computes them), in float64 so that summation
+    order cannot hide a wrong count or a wrong row behind float32 rounding.
+
+    The fast model encodes the valid agents (6 + 2 + 4 of 18 slots), the non-zero lanes plus
+    one all-zero lane (7 + 3 + 4 + 1 of 21) and the real tokens (12 + 14 = 26 of 39); with
+    model.pack_buckets = "on" (an NPU's "auto") those counts padded to pack_sizes (16, 16, 32)."""
+    import torch
+
+    from pmcore.batching import pack_size
+    from pmtorch.loss import clip_loss
+    from torch_fakes import fake_batch
+
+    sets = NO_DROP + ["llm.pack_tokens=true", f"model.pack_buckets={buckets}"]
+    cfgs = [load_config("tiny", sets + ["model.fast=false"]), load_config("tiny", sets)]
+    b = fake_batch(cfgs[0], B=3, N=6, M=7, n_valid=[6, 2, 4], m_valid=[7, 3, 4], seed=5)
+    G = cfgs[0].data.num_frames
+    res = []
+    for cfg in cfgs:
+        model = _torch_build(cfg).double().train()
+        rows = _torch_rows(model)
+        loss, _, out = clip_loss(model, b, cfg)
+        loss.backward()
+        bn = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
+        grads = {n: p.grad for n, p in model.named_parameters() if p.requires_grad}
+        res.append((rows, loss, out, grads, bn))
+    (r0, l0, o0, g0, bn0), (r1, l1, o1, g1, bn1) = res
+    assert r0 == {"agents": [18] * G, "lanes": [21] * G, "llm": [(3, 13)] * G}   # every slot
+    T = 6 + 2 + 4 + 7 + 3 + 4
+    if buckets == "on":
+        assert r1 == {"agents": [pack_size(12, 18)] * G, "lanes": [pack_size(15, 21)] * G,
+                      "llm": [(pack_size(T, 39),)] * G}
+    else:
+        assert r1 == {"agents": [12] * G, "lanes": [15] * G, "llm": [(T,)] * G}
+    assert l0.dtype == torch.float64
+    torch.testing.assert_close(l0, l1, atol=1e-12, rtol=1e-12)
+    for k in ("y_hat", "pi"):
+        torch.testing.assert_close(o0[k], o1[k], atol=1e-10, rtol=1e-10)
+    others = torch.from_numpy(b["x_key_valid"][-1, :, 1:])  # padded agents' rows: undefined
+    torch.testing.assert_close(o0["y_hat_others"][others], o1["y_hat_others"][others],
+                               atol=1e-10, rtol=1e-10)
+    assert g1["hist_embed.embed.weight"].abs().sum() > 0
+    assert g1["lane_embed.first_conv.fc1.weight"].abs().sum() > 0
+    assert g1["llm_in.weight"].abs().sum() > 0
+    assert set(g0) == set(g1)
+    for k in g0:
+        torch.testing.assert_close(g0[k], g1[k], atol=1e-10, rtol=1e-8, msg=k)
+    assert len(bn0) == 4
+    for k in bn0:
+        torch.testing.assert_close(bn0[k], bn1[k], atol=1e-10, rtol=1e-10, msg=k)
+
+
+def test_torch_fast_frame_without_valid_agents_and_memory_taps():
+    """A frame with no valid agent (nothing to gather) gives the reference's encoder values
+    (zero agent features) and finite outputs; the packed block's per-layer taps and the new memory equal the
+    reference's on the real tokens and are zero on padded ones."""
+    import torch
+
+    from pmcore.contract import frame
+    from torch_fakes import fake_batch
+
+    sets = NO_DROP + ["llm.pack_tokens=true"]
+    ref_m = _torch_build(load_config("tiny", sets + ["model.fast=false"])).eval()
+    fast_m = _torch_build(load_config("tiny", sets)).eval()
+    b = fake_batch(ref_m.cfg, B=2, N=4, M=5, m_valid=[5, 2], seed=6)
+    f = frame(b, 0)
+    with torch.no_grad():
+        ref, ref_mem = ref_m(f, None, taps=True)
+        out, mem = fast_m(f, None, taps=True)
+    kv = mem["x_valid"]
+    assert not kv.all()
+    for k in ("llm.layers.0", "llm"):
+        torch.testing.assert_close(out["taps"][k][kv], ref["taps"][k][kv], atol=1e-5, rtol=1e-5)
+        assert out["taps"][k][~kv].abs().max() == 0
+    torch.testing.assert_close(mem["x_encoder"][kv], ref_mem["x_encoder"][kv], atol=1e-5, rtol=1e-5)
+    f["x_key_valid"] = np.zeros_like(f["x_key_valid"])
+    with torch.no_grad():
+        out, _ = fast_m(f, None, taps=True)
+        ref, _ = ref_m(f, None, taps=True)
+    assert torch.count_nonzero(out["taps"]["hist_embed"]) == 0
+    assert torch.isfinite(out["y_hat"]).all()
+    for k in ("hist_embed", "lane_embed", "tokens"):   # the block's tokens: all padded now
+        torch.testing.assert_close(out["taps"][k], ref["taps"][k], atol=1e-5, rtol=1e-5)
+
+
+def test_torch_pack_buckets_setting():
+    """model.pack_buckets: "auto" pads on an Ascend NPU only; "on" / "off" anywhere; anything
+    else is refused, naming the key."""
+    import torch
+
+    from pmtorch.fast import bucketed
+
+    npu, cpu = types.SimpleNamespace(type="npu"), torch.device("cpu")
+    assert bucketed("auto", npu) and not bucketed("auto", cpu)
+    assert bucketed("on", cpu) and not bucketed("off", npu)
+    assert load_config("pangumotion").model.pack_buckets == "auto"
+    with pytest.raises(ConfigError, match="model.pack_buckets"):
+        load_config("tiny", ["model.pack_buckets=yes"])
+
+@pytest.mark.parametrize("n_query", [None, 9])
+def test_torch_fast_llm_equals_llm_stack(n_query):
+    """pmtorch.fast.fast_llm against LLMStack.forward, two layers, on a batch of widely
+    different sizes (much padding): the real tokens' outputs (with n_query: the wanted ones;
+    the others come out zero) and the input gradients (every real token is a key, so unwanted
+    ones get gradient too), exact and bucketed rows; in bfloat16 (autocast, as the model runs
+    it) as close to float32 as the reference is."""
+    import torch
+
+    from pmcore import bench as pb
+    from pmcore.llm_weights import random_llm_weights
+    from pmtorch.device import llm_autocast
+    from pmtorch.fast import fast_llm
+    from pmtorch.llm import LLMStack
+
+    cfg = load_config("tiny", ["llm.layers=[0, 1]"])
+    stack = LLMStack(cfg.llm)
+    stack.load_tensors(random_llm_weights(cfg.llm, 0))
+    w = pb.wide_batch(cfg, 4)
+    kv = torch.from_numpy(np.concatenate([w["x_key_valid"][1], w["lane_key_valid"][1]], 1))
+    gen = torch.Generator().manual_seed(2)
+    x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=gen, requires_grad=True)
+    wanted = kv.clone()
+    if n_query is not None:
+        wanted[:, n_query:] = False
+    r = torch.randn(x.shape, generator=gen) * wanted[..., None]
+    ref = stack(x, kv_valid=kv, n_query=n_query)
+    g_ref, = torch.autograd.grad((ref * r).sum(), x)
+    for bucketed in (False, True):
+        y = fast_llm(stack, x, kv, n_query=n_query, bucketed=bucketed)
+        g, = torch.autograd.grad((y * r).sum(), x)
+        assert (y - ref)[wanted].abs().max().item() < 1e-5
+        assert y[~wanted].abs().max().item() == 0.0
+        assert (g - g_ref)[kv].abs().max().item() < 1e-5
+        assert g[~kv].abs().max().item() == 0.0
+        if n_query is not None:
+            assert g[kv & ~wanted].abs().max().item() > 0
+    with torch.no_grad(), warnings.catch_warnings(), llm_autocast("cpu", "bfloat16"):
+        warnings.simplefilter("ignore")      # bfloat16 is emulated on an AVX2-only CPU
+        y16 = fast_llm(stack, x, kv, n_query=n_query).float()
+        ref16 = stack(x, kv_valid=kv, n_query=n_query).float()
+    err = [float((a - ref.detach())[wanted].norm() / ref.detach()[wanted].norm()) for a in (y16, ref16)]
+    assert 0 < err[0] < 3e-2 and err[0] < 2 * err[1] + 1e-3, err     # really bf16, as close
+# ----------------------------------------------------------------------------- end pmtorch
