@@ -180,4 +180,28 @@ def test_torch_fast_llm_equals_llm_stack(n_query):
         ref16 = stack(x, kv_valid=kv, n_query=n_query).float()
     err = [float((a - ref.detach())[wanted].norm() / ref.detach()[wanted].norm()) for a in (y16, ref16)]
     assert 0 < err[0] < 3e-2 and err[0] < 2 * err[1] + 1e-3, err     # really bf16, as close
+
+def test_torch_prepacked_linear_equals_module():
+    """pmtorch.fast.llm.linear on a frozen float32 nn.Linear: without gradient at <=
+    PREPACK_MAX_ROWS rows (oneDNN's pre-packed product) the module's values to float32
+    rounding, again after the weight changes (packed again); with gradient, above the row
+    limit and under autocast, the module itself."""
+    import torch
+
+    from pmtorch.fast.llm import PREPACK_MAX_ROWS, linear
+
+    g = torch.Generator().manual_seed(4)
+    mod = torch.nn.Linear(64, 96).requires_grad_(False)
+    few = torch.randn(2, PREPACK_MAX_ROWS // 2, 64, generator=g)           # 128 rows, 3-D
+    for _ in range(2):
+        with torch.no_grad():
+            y = linear(mod, few)
+            ref = torch.nn.functional.linear(few.double(), mod.weight.double(), mod.bias.double())
+            assert y.shape == (2, PREPACK_MAX_ROWS // 2, 96) and y.dtype == torch.float32
+            assert (y.double() - ref).abs().max().item() < 1e-5 * ref.abs().max().item()
+            mod.weight.mul_(-2.0)                                           # a new weight
+    big = torch.randn(PREPACK_MAX_ROWS + 1, 64, generator=g, requires_grad=True)
+    assert torch.equal(linear(mod, big), mod(big))
+    (gx,) = torch.autograd.grad(linear(mod, big).sum(), big)
+    assert torch.equal(gx, torch.ones(len(big), 96) @ mod.weight)
 # ----------------------------------------------------------------------------- end pmtorch

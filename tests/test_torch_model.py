@@ -358,3 +358,60 @@ def test_lane_encoder_shared_rows_equal_concat():
     torch.manual_seed(1)
     enc2 = LaneEncoder(cfg).train()
     torch.testing.assert_close(enc2(x), ref, atol=1e-5, rtol=1e-5)
+
+
+def _numpy_pangu_layer(t: dict, cfg, x, valid):
+    """One decoder layer and the unit RMSNorm in float64 numpy, from the weight file layout."""
+    p = "layers.0."
+
+    def rms(v, w):
+        return w * v / np.sqrt(np.mean(v ** 2, -1, keepdims=True) + cfg.rms_eps)
+
+    def lin(v, name):
+        y = v @ t[p + name + ".weight"].T
+        return y + t[p + name + ".bias"] if (p + name + ".bias") in t else y
+
+    B, S, _ = x.shape
+    h = rms(x, t[p + "input_layernorm.weight"])
+    Hq, Hkv, Dh = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+    q = lin(h, "self_attn.q_proj").reshape(B, S, Hq, Dh)
+    k = lin(h, "self_attn.k_proj").reshape(B, S, Hkv, Dh)
+    v = lin(h, "self_attn.v_proj").reshape(B, S, Hkv, Dh)
+    o = np.zeros((B, S, Hq, Dh))
+    for hq in range(Hq):
+        g = hq // (Hq // Hkv)                       # KV head g serves query heads g*r .. g*r+r-1
+        s = np.einsum("bqd,bkd->bqk", q[:, :, hq], k[:, :, g]) / np.sqrt(Dh)
+        s = np.where(valid[:, None, :], s, -np.inf)
+        pr = np.exp(s - s.max(-1, keepdims=True))
+        pr /= pr.sum(-1, keepdims=True)
+        o[:, :, hq] = np.einsum("bqk,bkd->bqd", pr, v[:, :, g])
+    h1 = x + lin(o.reshape(B, S, -1), "self_attn.out_proj")
+    h2 = rms(h1, t[p + "post_attention_layernorm.weight"])
+    gate = lin(h2, "mlp.gate_proj")
+    out = h1 + lin(gate / (1 + np.exp(-gate)) * lin(h2, "mlp.up_proj"), "mlp.down_proj")
+    return rms(out, 1.0)
+
+
+def test_llm_layer_matches_numpy_reference():
+    """LLMStack (the reference) and pmtorch.fast's packed block against a float64 numpy layer
+    (pmjax's test of the same name): real tokens equal; the packed block leaves padded ones 0."""
+    from pmcore.llm_weights import random_llm_weights
+    from pmtorch.fast import fast_llm
+    from pmtorch.llm import LLMStack
+
+    cfg = load_config("tiny").llm
+    tensors = random_llm_weights(cfg, seed=4)
+    stack = LLMStack(cfg)
+    stack.load_tensors(tensors)
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(2, 6, cfg.hidden_size))
+    valid = np.ones((2, 6), bool)
+    valid[1, 4:] = False
+    want = _numpy_pangu_layer({k: v.astype(np.float64) for k, v in tensors.items()}, cfg, x, valid)
+    xt, vt = torch.from_numpy(x).float(), torch.from_numpy(valid)
+    with torch.no_grad():
+        got = stack(xt, kv_valid=vt).double().numpy()
+        packed = fast_llm(stack, xt, vt).double().numpy()
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    np.testing.assert_allclose(packed[valid], want[valid], atol=2e-5)
+    assert not packed[~valid].any()

@@ -11,6 +11,10 @@ agents, when a sub-scene's memory is not needed); every real token stays a key.
 bucketed (model.pack_buckets): the packed rows, and the last layer's query rows, padded to the
 smallest of `pmcore.batching.pack_sizes(B * S)` that holds them (pmjax's sizes); the padding
 rows read grid slot 0 and are written to a slot past the grid, which `unpack` drops.
+Few-row products without gradient in float32 on a CPU with oneDNN (batch-1 inference: ~88
+tokens a frame, ~27 agent queries in the last one) take oneDNN's product on the weight
+pre-packed in its blocked layout (`linear`), which beats MKL's sgemm there
+(docs/PERFORMANCE.md, item 16); training, larger batches and bfloat16 run the module itself.
 
 Shape letters: B batch, S tokens per scene, T packed tokens, Tq packed queries, H hidden.
 """
@@ -18,10 +22,38 @@ Shape letters: B batch, S tokens per scene, T packed tokens, Tq packed queries, 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from .rows import Rows, pack, pack_plan, unpack
 
-__all__ = ["fast_llm"]
+__all__ = ["fast_llm", "linear", "PREPACK_MAX_ROWS"]
+
+PREPACK_MAX_ROWS = 128   # `linear` takes the pre-packed product up to this many rows
+
+
+def _prepack_available() -> bool:
+    ops = torch.ops.mkldnn
+    return bool(torch.backends.mkldnn.is_available() and hasattr(ops, "_linear_pointwise")
+                and hasattr(ops, "_reorder_linear_weight"))
+
+
+def linear(mod, x: torch.Tensor) -> torch.Tensor:
+    """`mod(x)` for a frozen nn.Linear. Without gradient, in float32 outside autocast, on a
+    CPU with oneDNN and at most PREPACK_MAX_ROWS rows: oneDNN's product on the weight packed
+    once in its blocked layout (kept on the module, packed again when the weight changes);
+    the same values to float32 rounding."""
+    if (torch.is_grad_enabled() and x.requires_grad) or x.device.type != "cpu" or \
+            x.dtype != torch.float32 or mod.weight.dtype != torch.float32 or \
+            torch.is_autocast_enabled("cpu") or x.numel() > PREPACK_MAX_ROWS * x.shape[-1] or \
+            not _prepack_available():
+        return mod(x)
+    w = mod.weight
+    key = (w.data_ptr(), w._version)
+    cached = mod.__dict__.get("_prepacked")
+    if cached is None or cached[0] != key:
+        cached = (key, torch.ops.mkldnn._reorder_linear_weight(w.detach(), None))
+        mod.__dict__["_prepacked"] = cached
+    return torch.ops.mkldnn._linear_pointwise(x, cached[1], mod.bias, "none", [], "")
 
 
 def _packed_layer(layer, h, kv_valid, rows, queries):
@@ -33,12 +65,13 @@ def _packed_layer(layer, h, kv_valid, rows, queries):
     picks, q_rows = (None, rows) if queries is None else queries
     n = layer.input_layernorm(h)                                              # (T, H)
     n_q, h_q = (n, h) if picks is None else (n.index_select(0, picks), h.index_select(0, picks))
-    q = unpack(attn.q_proj(n_q), q_rows.scatter, B, S)                        # (B, S, Hq*Dh)
-    k = unpack(attn.k_proj(n), rows.scatter, B, S)                            # (B, S, Hkv*Dh)
-    v = unpack(attn.v_proj(n), rows.scatter, B, S)
+    q = unpack(linear(attn.q_proj, n_q), q_rows.scatter, B, S)                # (B, S, Hq*Dh)
+    k = unpack(linear(attn.k_proj, n), rows.scatter, B, S)                    # (B, S, Hkv*Dh)
+    v = unpack(linear(attn.v_proj, n), rows.scatter, B, S)
     o = pack(attn.attend(q, k, v, kv_valid=kv_valid), q_rows.gather)          # (Tq, Hq*Dh)
-    x = h_q + attn.out_proj(o)
-    return x + layer.mlp(layer.post_attention_layernorm(x))
+    x = h_q + linear(attn.out_proj, o)
+    m, n2 = layer.mlp, layer.post_attention_layernorm(x)                      # SwiGLU
+    return x + linear(m.down_proj, F.silu(linear(m.gate_proj, n2)) * linear(m.up_proj, n2))
 
 
 def fast_llm(stack, x: torch.Tensor, kv_valid: torch.Tensor | None = None,
