@@ -12,6 +12,7 @@ path has its switch under `model.fast`:
 | `encoders.encode_agents` | `hist_embed(hist)` on every agent slot | `model.pack_encoders` |
 | `encoders.encode_lanes` | `lane_embed(lanes, weight=)` on every lane slot | `model.pack_encoders` |
 | `llm.fast_llm` | `LLMStack.forward` on the padded grid | `llm.pack_tokens` |
+| `llm.linear` (inside fast_llm) | a frozen nn.Linear: oneDNN's pre-packed weight for float32 products of <= 128 rows without gradient on a CPU | `llm.pack_tokens` |
 | bucketed row counts (`rows.Rows`) | the exact packed row counts | `model.pack_buckets` |
 
 What each gains is in docs/PERFORMANCE.md.
