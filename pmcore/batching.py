@@ -6,6 +6,7 @@ and torch with torch.from_numpy; this module imports neither.
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -16,7 +17,7 @@ import numpy as np
 from .config import DataConfig
 from .contract import BATCH_FIELDS, META_FIELDS, ContractError, validate_batch
 
-__all__ = ["collate", "bucket", "epoch_order", "shard_indices", "batch_indices",
+__all__ = ["collate", "collate_flat", "batch_from_flat", "bucket", "epoch_order", "shard_indices", "batch_indices",
            "bucket_shapes", "BatchLoader", "PACK_BUCKETS", "PACK_MULTIPLE", "pack_sizes",
            "pack_size"]
 
@@ -62,8 +63,18 @@ def collate(samples: Sequence[dict], cfg) -> dict:
     """Samples (G, N_i, ...) -> batch (G, B, N, ...), N and M padded to their buckets.
 
     N = bucket(max N_i, data.agent_bucket), M = bucket(max M_i, data.lane_bucket); padding is
-    0 / False. META_FIELDS become (B,) unicode arrays.
+    0 / False. META_FIELDS become (B,) unicode arrays. The arrays are views of one buffer
+    (`collate_flat`).
     """
+    return batch_from_flat(collate_flat(samples, cfg))
+
+
+def collate_flat(samples: Sequence[dict], cfg, pad_to: tuple[int, int] | None = None) -> tuple:
+    """collate's batch as (buffer, layout, meta): every array in one zero-initialised uint8
+    buffer (one allocation, and one shared-memory block when a worker process hands it over),
+    layout ((name, dtype, shape, offset), ...), meta {META_FIELDS: [str] * B}. pad_to: (N, M)
+    to pad to at least (data parallelism: the bucket of the global batch, so that every
+    process's share has one shape)."""
     cfg = _data_cfg(cfg)
     if not samples:
         raise ValueError("collate: empty list of samples")
@@ -76,25 +87,50 @@ def collate(samples: Sequence[dict], cfg) -> dict:
                                 " with and without targets?)")
     size = {"N": bucket(max(s["x_valid"].shape[1] for s in samples), cfg.agent_bucket),
             "M": bucket(max(s["lane_valid"].shape[1] for s in samples), cfg.lane_bucket)}
+    if pad_to is not None:
+        size = {"N": max(size["N"], int(pad_to[0])), "M": max(size["M"], int(pad_to[1]))}
     B = len(samples)
-    out = {}
+    layout, off = [], 0
     for k in keys:
         first = samples[0][k]
         pad = _PAD_AXIS[k]
         shape = list(first.shape)
         if pad is not None:
             shape[pad[1]] = size[pad[0]]
-        arr = np.zeros([shape[0], B] + shape[1:], first.dtype)  # (G, B, ...)
+        shape = (shape[0], B, *shape[1:])                        # (G, B, ...)
+        layout.append((k, first.dtype.str, shape, off))
+        off += -(-first.dtype.itemsize * math.prod(shape) // 64) * 64
+    buf = np.zeros(off, np.uint8)
+    arrays = _views(buf, layout)
+    for k in keys:
+        arr, G = arrays[k], arrays[k].shape[0]
         for b, s in enumerate(samples):
             v = s[k]
-            if v.shape[0] != shape[0]:
+            if v.shape[0] != G:
                 raise ContractError(f"collate: {k} of sample {b} has G={v.shape[0]}, "
-                                    f"sample 0 has G={shape[0]}")
-            arr[(slice(None), b) + tuple(slice(0, n) for n in v.shape[1:])] = v
-        out[k] = arr
+                                    f"sample 0 has G={G}")
+            if v.ndim == 1:
+                arr[:, b] = v
+            elif v.ndim == 2:
+                arr[:, b, :v.shape[1]] = v
+            else:
+                arr[(slice(None), b) + tuple(slice(0, n) for n in v.shape[1:])] = v
+    meta = {m: [str(s[m]) for s in samples] for m in META_FIELDS}
+    validate_batch({**arrays, **{m: np.array(v) for m, v in meta.items()}})
+    return buf, tuple(layout), meta
+
+
+def _views(buf: np.ndarray, layout) -> dict:
+    return {k: buf[off:off + np.dtype(dt).itemsize * math.prod(shape)].view(dt).reshape(shape)
+            for k, dt, shape, off in layout}
+
+
+def batch_from_flat(flat: tuple) -> dict:
+    """The batch dict of a collate_flat result (arrays are views of its buffer)."""
+    buf, layout, meta = flat
+    out = _views(np.asarray(buf), layout)
     for m in META_FIELDS:
-        out[m] = np.array([str(s[m]) for s in samples])
-    validate_batch(out)
+        out[m] = np.array(meta[m])
     return out
 
 
@@ -147,8 +183,8 @@ _DONE = object()
 class BatchLoader:
     """Iterates collated batches of a dataset, epoch by epoch, prefetched in a background thread.
 
-    `loader.epoch(e)` yields the batches of epoch e (order fixed by seed and e; this rank's shard
-    of it); `iter(loader)` uses the epoch set by `set_epoch`. num_workers > 0 builds samples in
+    `loader.epoch(e, start)` yields the batches of epoch e from batch `start` on (order fixed by
+    seed and e; this rank's shard of it; the batches before `start` are not built); `iter(loader)` uses the epoch set by `set_epoch`. num_workers > 0 builds samples in
     that many threads and keeps up to `prefetch` batches ready in a bounded queue; an exception
     in a worker is raised in the consumer. num_workers = 0 works in the caller's thread.
     """
@@ -167,15 +203,16 @@ class BatchLoader:
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         shard_indices(np.zeros(0), rank, world)  # checks rank / world
         self._epoch = 0
+        from .loader import RunBatches
+        self._run = RunBatches(dataset, self.cfg, self.batch_size, seed, shuffle, drop_last,
+                               rank, world)
 
     def set_epoch(self, epoch: int) -> None:
         self._epoch = int(epoch)
 
     def indices(self, epoch: int) -> list[np.ndarray]:
-        """This rank's batches of dataset indices for an epoch."""
-        order = epoch_order(len(self.dataset), self.seed, epoch, self.shuffle)
-        return batch_indices(shard_indices(order, self.rank, self.world), self.batch_size,
-                             self.drop_last)
+        """This rank's batches of dataset indices for an epoch (pmcore.loader.RunBatches)."""
+        return self._run.indices(epoch)
 
     def __len__(self) -> int:
         per_rank = -(-len(self.dataset) // self.world)
@@ -188,17 +225,17 @@ class BatchLoader:
     def __iter__(self) -> Iterator[dict]:
         return self.epoch(self._epoch)
 
-    def _make(self, idx: np.ndarray, pool) -> dict:
-        items = [int(i) for i in idx]
+    def _make(self, epoch: int, k: int, pool) -> dict:
+        items = [int(i) for i in self.indices(epoch)[k]]
         samples = list(pool.map(self.dataset.__getitem__, items)) if pool else \
             [self.dataset[i] for i in items]
-        return collate(samples, self.cfg)
+        return batch_from_flat(collate_flat(samples, self.cfg, self._run.pad_to(epoch, k)))
 
-    def epoch(self, epoch: int) -> Iterator[dict]:
-        batches = self.indices(epoch)
+    def epoch(self, epoch: int, start: int = 0) -> Iterator[dict]:
+        batches = range(start, len(self.indices(epoch)))
         if self.num_workers <= 0:
-            for idx in batches:
-                yield self._make(idx, None)
+            for k in batches:
+                yield self._make(epoch, k, None)
             return
         q: queue.Queue = queue.Queue(maxsize=self.prefetch)
         stop = threading.Event()
@@ -215,8 +252,8 @@ class BatchLoader:
         def produce():
             try:
                 with ThreadPoolExecutor(self.num_workers) as pool:
-                    for idx in batches:
-                        if stop.is_set() or not put(self._make(idx, pool)):
+                    for k in batches:
+                        if stop.is_set() or not put(self._make(epoch, k, pool)):
                             return
                 put(_DONE)
             except BaseException as e:  # handed to the consumer

@@ -157,12 +157,15 @@ def _trainer(cfg, steps_per_epoch: int):
 
 
 def _loader(ds, cfg, shuffle: bool, batch_size=None):
+    """Grain (pmjax.data): data.num_workers worker processes for training; evaluation, read
+    again at every validation, in this process (no worker start-up per pass)."""
     import jax
-    from pmcore.batching import BatchLoader
+    from pmjax.data import make_loader
 
-    return BatchLoader(ds, cfg, batch_size=batch_size, seed=cfg.train.seed, shuffle=shuffle,
+    return make_loader(ds, cfg, batch_size=batch_size, seed=cfg.train.seed, shuffle=shuffle,
                        drop_last=shuffle and jax.device_count() > 1,
-                       rank=jax.process_index(), world=jax.process_count())
+                       rank=jax.process_index(), world=jax.process_count(),
+                       num_workers=None if shuffle else 0)
 
 
 def _plots(trainer, loader, out: Path, n: int) -> None:
@@ -176,6 +179,9 @@ def _plots(trainer, loader, out: Path, n: int) -> None:
         for b in range(batch["x_valid"].shape[1]):
             if done >= n:
                 return
+            if out is None:  # a process other than the first: predictions only
+                done += 1
+                continue
             plot_scene(batch_item(batch, b), pred["y_hat"][b], softmax(pred["pi"][b:b + 1])[0],
                        path=out / f"scene_{batch['scenario_id'][b]}.png")
             done += 1
@@ -231,6 +237,7 @@ def _cmd_train(args, cfg) -> int:
         if ck.candidates():
             meta = ck.restore_newest(trainer)
             start_epoch, start_batch = meta["epoch"], meta["batch_in_epoch"]
+            train_loader.restore(meta.get("loader"))  # the Grain iterator's saved state
             say(f"pmjax train: resumed from {meta['restored_from']} at step {meta['step']}, "
                 f"epoch {start_epoch}, batch {start_batch}")
         else:
@@ -251,7 +258,8 @@ def _cmd_train(args, cfg) -> int:
     val = fit(trainer, train_loader, out, val_loader, ck, start_epoch, start_batch,
               progress=not args.no_progress, echo=say)
     ck.close()
-    if not main_process:
+    if not main_process:  # the plots' predictions are collective: every process runs them
+        _plots(trainer, val_loader, None, cfg.eval.plot_scenes)
         return 0
     write_atomic(out / METRICS_NAME, json.dumps(val, indent=1) + "\n")
     plot_learning_curve(out / LOG_NAME, out / CURVE_NAME, title=f"{out.name}: learning curve "
