@@ -5,7 +5,7 @@
 
 Each twin runs as a child process, `python -m pmjax.cli bench ...` then `python -m pmtorch.cli
 bench ...` with the same flags, one after the other and never both at once (they would contend for
-the cores); each writes its JSON report (pmcore.bench.BENCH_KEYS and more) to a temporary file
+the cores); each writes its JSON report (pmbench.report.BENCH_KEYS and more) to a temporary file
 read back here. `--synthetic N`: the scenes are written and preprocessed once, here, and both
 children read that folder (`--data`), so both twins time the same scenes.
 
@@ -16,7 +16,7 @@ the model's child also builds the counterpart and times both batch-1 clips alter
 of the two separate runs, minutes apart on a machine whose speed drifts, is kept as
 `latency_ratio_separate`).
 
-Ratios (`twin_ratios`, constants in pmcore.bench): per twin,
+Ratios (`twin_ratios`, constants in pmbench.goals): per twin,
     train_over_upstream = train_samples_per_s / torch fp32 matmul GFLOP/s / U,
         U = UPSTREAM_TRAIN_PER_MATMUL = 2.29 / 201 (ANCHORS.md). The matmul is torch's fp32
         2048^3 matmul measured around that twin's own run: a short probe process right before
@@ -41,8 +41,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from pmcore import bench as pb
-from pmcore.cpu import cpu_info, describe
+from pmbench import batches as bb, goals as gl, report as rp
+from pmbench.cpu import cpu_info, describe
 
 __all__ = ["TWINS", "BenchError", "child_argv", "run_twin", "counterpart",
            "twin_ratios", "cpu_notes", "torch_matmul_probe", "matmul_denominators",
@@ -134,26 +134,26 @@ def twin_ratios(twin: str, r: dict, torch_matmul: float | None, base: dict | Non
     per_mm = _ratio(r.get("train_samples_per_s"), torch_matmul)
     out = {
         "train_per_torch_matmul": per_mm,
-        "train_over_upstream": _ratio(per_mm, pb.UPSTREAM_TRAIN_PER_MATMUL),
-        "train_goal": pb.GOAL_TRAIN_OVER_UPSTREAM.get((twin, dtype)),
+        "train_over_upstream": _ratio(per_mm, gl.UPSTREAM_TRAIN_PER_MATMUL),
+        "train_goal": gl.GOAL_TRAIN_OVER_UPSTREAM.get((twin, dtype)),
         "llm_over_matmul": _ratio(r.get("llm_gflops_per_s"), r.get("matmul_gflops_per_s")),
         "llm_over_matmul_dtype": _ratio(r.get("llm_gflops_per_s"), mm_dtype),
-        "llm_goal": pb.GOAL_LLM_OVER_MATMUL,
+        "llm_goal": gl.GOAL_LLM_OVER_MATMUL,
         "loader_over_train": _ratio(r.get("loader_samples_per_s"), r.get("train_samples_per_s")),
-        "loader_goal": pb.GOAL_LOADER_OVER_TRAIN,
+        "loader_goal": gl.GOAL_LOADER_OVER_TRAIN,
     }
     paired = r.get("paired_latency")
     if base is not None:
         out.update(latency_ratio=_ratio(r.get("infer_ms_p50"), base.get("infer_ms_p50")),
                    stream_latency_ratio=_ratio(r.get("stream_step_ms_p50"),
                                                base.get("stream_step_ms_p50")),
-                   latency_goal=pb.GOAL_LATENCY_RATIO, latency_source=LATENCY_SEPARATE)
+                   latency_goal=gl.GOAL_LATENCY_RATIO, latency_source=LATENCY_SEPARATE)
     if paired:   # timed interleaved in the model's own process: preferred
         out.update(latency_ratio_separate=out.get("latency_ratio"),
                    stream_latency_ratio_separate=out.get("stream_latency_ratio"),
                    latency_ratio=paired.get("latency_ratio_p50"),
                    stream_latency_ratio=paired.get("stream_latency_ratio_p50"),
-                   latency_goal=pb.GOAL_LATENCY_RATIO,
+                   latency_goal=gl.GOAL_LATENCY_RATIO,
                    latency_source=LATENCY_PAIRED.format(n=paired.get("pairs")))
     return out
 
@@ -224,7 +224,7 @@ def _prepare_synthetic(cfgs, num: int, root: Path) -> dict:
         key = repr(cfg.data)
         if key not in out:
             folder = root / f"d{len(out)}"
-            pb.synthetic_dataset(cfg, num, out_dir=folder)       # writes folder/raw, folder/npz
+            bb.synthetic_dataset(cfg, num, out_dir=folder)       # writes folder/raw, folder/npz
             out[key] = str(folder / "npz")
     return out
 
@@ -297,8 +297,8 @@ def run_parity_bench(config: str, sets=(), batch: int = 8, steps: int = 8, data=
                        for tw, r in reports.items()}
     if "jax" in reports and "torch" in reports:
         merged["ratios"] = {k: _ratio(reports["jax"].get(k), reports["torch"].get(k))
-                            for k in pb.BENCH_KEYS}
-    merged["upstream_train_per_matmul"] = pb.UPSTREAM_TRAIN_PER_MATMUL
+                            for k in rp.BENCH_KEYS}
+    merged["upstream_train_per_matmul"] = gl.UPSTREAM_TRAIN_PER_MATMUL
     merged["cpu"] = cpu_info()
     merged["cpu_notes"] = cpu_notes(merged["cpu"],
                                     cfg.llm.compute_dtype if cfg.llm.enabled else None)
@@ -317,7 +317,7 @@ def _fmt(v) -> str:
 def _table(reports: dict, twins, ratio: bool) -> list[str]:
     head = f"{'key':26s}" + "".join(f"{t:>12s}" for t in twins) + (f"{'jax/torch':>12s}" if ratio else "")
     lines = [head]
-    for k in pb.BENCH_KEYS:
+    for k in rp.BENCH_KEYS:
         vals = [reports.get(t, {}).get(k) for t in twins]
         row = f"{k:26s}" + "".join(f"{_fmt(v):>12s}" for v in vals)
         if ratio:
@@ -345,7 +345,7 @@ def format_report(m: dict) -> str:
     per = ", ".join(f"{t} {_fmt(v)}" for t, v in by.items())
     lines += ["", f"goals (torch fp32 matmul {_fmt(m['torch_matmul_gflops_per_s'])} GFLOP/s"
                   + (f" [{per}]" if per else "") + f", {m['torch_matmul_source']}; "
-                  f"U = {pb.UPSTREAM_TRAIN_PER_MATMUL:.4g})",
+                  f"U = {gl.UPSTREAM_TRAIN_PER_MATMUL:.4g})",
               f"{'ratio':26s}" + "".join(f"{t:>12s}" for t in m["goals"]) + f"{'goal':>12s}"]
     rows = [("train_over_upstream", "train_goal", ">="), ("llm_over_matmul", None, ""),
             ("llm_over_matmul_dtype", "llm_goal", ">="), ("loader_over_train", "loader_goal", ">="),
@@ -374,7 +374,7 @@ def main_bench(args) -> int:
                               args.synthetic, _twins(args.twins), args.llm, args.baseline,
                               getattr(args, "quick", False), args.timeout)
     print(format_report(merged))
-    pb.write_json_report(merged, args.json)
+    rp.write_json_report(merged, args.json)
     for err in merged["errors"].values():
         print(err, file=sys.stderr)
     return 1 if merged["errors"] else 0

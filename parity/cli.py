@@ -111,7 +111,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_bench_parser(sub) -> None:
     """`parity bench`: the twins' bench flags plus --twins, --llm, --baseline, --timeout."""
-    from pmcore.bench_args import add_bench_arguments
+    from pmbench.args import add_bench_arguments
 
     p = sub.add_parser("bench", help="run pmjax bench and pmtorch bench, print them side by side")
     add_bench_arguments(p)

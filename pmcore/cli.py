@@ -62,7 +62,7 @@ def _preprocess(args) -> int:
 
 
 def _bench(args) -> int:
-    from pmcore.preprocess_bench import bench_preprocess, format_bench
+    from pmbench.preprocess import bench_preprocess, format_bench
 
     res = bench_preprocess(args.raw, synthetic=args.synthetic, repeats=args.repeats,
                            cfg=_data_config(args.config, []))

@@ -1,6 +1,6 @@
 """`pmjax bench`: training throughput, compile time, latency, the LLM block's achieved rate.
 
-`run_bench(cfg, batch, steps, data, synthetic) -> dict` with pmcore.bench.BENCH_KEYS and the
+`run_bench(cfg, batch, steps, data, synthetic) -> dict` with pmbench.report.BENCH_KEYS and the
 details below. Train batch: `data` a folder of preprocessed scenes (index.json), else
 `synthetic` N synthetic scenes, else (both empty, or data == "anchor") the anchor batch of
 ANCHORS.md (three labelled real samples repeated [0, 1, 2, 0, 1, 2, 0, 1]).
@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from pmcore import bench as pb
+from pmbench import batches as bb, goals as gl, report as rp, timing as tm
 from pmcore.batching import pack_size
 from pmcore.contract import frame, model_arrays
 
@@ -41,18 +41,18 @@ def _product(n: int, dtype):
 
 def matmul_size(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> int:
     """n, or a smaller power-of-two fraction of it where `repeat + 3` products of n would take
-    longer than pmcore.bench.MATMUL_BUDGET_S (a slow bfloat16 dot on some CPU)."""
+    longer than pmbench.timing.MATMUL_BUDGET_S (a slow bfloat16 dot on some CPU)."""
     def seconds(m):
         fn = _product(m, dtype)
         fn()                                    # compile
-        return pb.time_calls(fn, 1, warmup=0)["median_s"]
+        return tm.time_calls(fn, 1, warmup=0)["median_s"]
 
-    return pb.fit_matmul_size(n, seconds, repeat + 3)
+    return tm.fit_matmul_size(n, seconds, repeat + 3)
 
 
 def matmul_gflops(n: int = 2048, dtype=jnp.float32, repeat: int = 10) -> float:
     """jnp.matmul of (n, n) normal matrices under jit, 3 warm-ups, median: GFLOP/s."""
-    t = pb.time_calls(_product(n, dtype), repeat, warmup=3)["median_s"]
+    t = tm.time_calls(_product(n, dtype), repeat, warmup=3)["median_s"]
     return 2.0 * n ** 3 / t / 1e9
 
 
@@ -105,12 +105,12 @@ def _latency_fns(model, arrays: dict):
 
 def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
     """(three-frame clip ms, one sub-scene with memory ms), eval, medians (compiled first)."""
-    return pb.latency_ms(_latency_fns(model, arrays), repeat)
+    return tm.latency_ms(_latency_fns(model, arrays), repeat)
 
 
 def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
-    """pmcore.bench.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
-    return pb.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
+    """pmbench.timing.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
+    return rp.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
 
 
 def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
@@ -124,7 +124,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
     per_scene = np.asarray(kv.sum(1), np.int64)
     T = int(per_scene.sum())
     Tb = pack_size(T, B * S)
-    useful = pb.llm_flops(cfg.llm, T, int((per_scene ** 2).sum()))
+    useful = gl.llm_flops(cfg.llm, T, int((per_scene ** 2).sum()))
     graphdef, state = nnx.split(model.llm)
 
     def make(kind):
@@ -136,9 +136,9 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
             return fast_llm(stack, x, kv, pack_tokens=kind == "fast_packed")
         return f
 
-    flops = {"model": pb.llm_flops(cfg.llm, B * S, B * S * S),
-             "fast_padded": pb.llm_flops(cfg.llm, B * S, B * S * S),
-             "fast_packed": pb.llm_flops(cfg.llm, Tb, B * S * S)}  # attention on the grid
+    flops = {"model": gl.llm_flops(cfg.llm, B * S, B * S * S),
+             "fast_padded": gl.llm_flops(cfg.llm, B * S, B * S * S),
+             "fast_packed": gl.llm_flops(cfg.llm, Tb, B * S * S)}  # attention on the grid
     out = {}
     for kind, fl in flops.items():
         if ways is not None and kind not in ways:
@@ -147,7 +147,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
         t0 = time.perf_counter()
         f.lower(state, x, kv).compile()
         c = time.perf_counter() - t0
-        t = pb.time_calls(lambda: f(state, x, kv).block_until_ready(), repeat, warmup=2)["median_s"]
+        t = tm.time_calls(lambda: f(state, x, kv).block_until_ready(), repeat, warmup=2)["median_s"]
         out[kind] = {"ms_p50": t * 1e3, "compile_s": c, "gflop": fl / 1e9,
                      "gflops_per_s": fl / t / 1e9, "useful_gflops_per_s": useful / t / 1e9}
     if "fast_packed" in out:
@@ -158,11 +158,6 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
 def _plain_llm(stack, x, kv):
     return stack.padded(x, kv)
 
-
-def _use_fast_llm(model, cfg) -> bool:
-    """Whether the model's LLMStack runs packing.fast_llm (llm.pack_tokens; pmjax.llm routes it)."""
-    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
-                getattr(model.llm, "handles_pack_tokens", False))
 
 
 def compiled_shapes(jitted) -> int | None:
@@ -188,7 +183,7 @@ def _train(model, cfg, batch: dict, repeat: int, prng_impl=None) -> dict:
         trainer.state, m = trainer.train_step(trainer.state, arrays, key)
         _block(m)
 
-    t = pb.time_calls(run, repeat, warmup=1)
+    t = tm.time_calls(run, repeat, warmup=1)
     return {"median_s": t["median_s"], "compile_s": max(0.0, first - t["median_s"]),
             "shapes": compiled_shapes(trainer.train_step), "model": trainer.model}
 
@@ -207,13 +202,13 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     from .host import tune_host
 
     host = tune_host()   # the CLI called it first; a library caller gets what is still possible
-    cfg = pb.bench_config(cfg)
+    cfg = rp.bench_config(cfg)
     load0 = os.getloadavg()[0]
     t_start = time.time()
-    batch_np, dataset, source = pb.select_batch(cfg, batch, data, synthetic)
+    batch_np, dataset, source = bb.select_batch(cfg, batch, data, synthetic)
     arrays = model_arrays(batch_np)
     model = build_model(cfg, seed=0)
-    if _use_fast_llm(model, cfg) and cfg.llm.compute_dtype == "bfloat16":
+    if rp.uses_fast_llm(model, cfg) and cfg.llm.compute_dtype == "bfloat16":
         store_frozen(model.llm, jnp.bfloat16)
     repeat = max(1, steps)
     train = _train(model, cfg, batch_np, repeat, prng_impl)
@@ -227,7 +222,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     llm = llm_block_bench(model, cfg, frame(arrays, G - 1), max(2, repeat // 2),
                           [way] if quick else None) if cfg.llm.enabled else {}
     chosen = llm.get(way, {})
-    loader = pb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
+    loader = bb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
     mm = 512 if quick else 2048
     mm_bf16 = matmul_size(mm, jnp.bfloat16)
     report = {
@@ -237,21 +232,21 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "stream_step_ms_p50": stream_ms,
         "compile_s": train["compile_s"],
         "compiled_shapes": train["shapes"],
-        "peak_rss_mb": pb.peak_rss_mb(),
+        "peak_rss_mb": tm.peak_rss_mb(),
         "llm_gflops_per_s": chosen.get("gflops_per_s"),
         "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
         "llm_block": llm,
         "matmul_gflops_per_s": matmul_gflops(mm),
         "matmul_bf16_gflops_per_s": matmul_gflops(mm_bf16, dtype=jnp.bfloat16),
-        "numpy_matmul_gflops_per_s": pb.numpy_matmul_gflops(mm),
+        "numpy_matmul_gflops_per_s": tm.numpy_matmul_gflops(mm),
         "matmul_n": mm, "matmul_bf16_n": mm_bf16,
-        "tokens_padded_fraction": pb.tokens_padded_fraction(batch_np),
+        "tokens_padded_fraction": bb.tokens_padded_fraction(batch_np),
         "loader_samples_per_s": loader["samples_per_s"],
         "loader_shapes": loader["shapes"],
         "prng_impl": prng_impl or str(jax.config.jax_default_prng_impl),
         "framework": f"jax {jax.__version__}", "devices": [str(d) for d in jax.devices()],
         **host,
-        **pb.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
+        **rp.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
     }
     if paired is not None:
         report["paired_latency"] = paired

@@ -7,7 +7,7 @@
     pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
                   [--ckpt DIR] [--split test]
     pmjax info    --config FILE [--set k=v]... [--json FILE]
-    pmjax bench   (pmcore.bench_args.add_bench_arguments flags; pmjax.bench.run_bench)
+    pmjax bench   (pmbench.args.add_bench_arguments flags; pmjax.bench.run_bench)
     pmjax stream  --config FILE [--set k=v]... [--ckpt DIR] --scenario DIR --out DIR
                   (pmcore.replay.add_stream_arguments flags)
     pmjax export  --config FILE [--set k=v]... [--ckpt DIR] --out DIR [--shape NxM]...
@@ -81,7 +81,7 @@ def _parser(argv=None) -> argparse.ArgumentParser:
             s.add_argument("--ckpt", "--checkpoint", dest="ckpt",
                            help="checkpoint folder (default <out>/checkpoints)")
             s.add_argument("--split", default="val" if name == "eval" else "test")
-    from pmcore.bench_args import add_bench_arguments
+    from pmbench.args import add_bench_arguments
     add_bench_arguments(sub.add_parser(
         "bench", help="throughput, latency, compile time, LLM block rate (pmjax.bench)"))
     st = sub.add_parser("stream", help="replay a raw AV2 scenario through the online path: "
@@ -381,7 +381,7 @@ def _main(argv) -> int:
         tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
         enable_compile_cache(args.compile_cache)
     if args.cmd == "bench":
-        from pmcore.bench import bench_cli
+        from pmbench.report import bench_cli
         from pmjax.bench import run_bench
         return bench_cli(args, run_bench)
     cfg = load_config(args.config, args.set)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import jax
 
-from pmcore.cpu import warn_bf16
+from pmbench.cpu import warn_bf16
 
 __all__ = ["tune_host", "emulated_bf16_warning"]
 
@@ -33,7 +33,7 @@ _status: dict | None = None
 
 
 def emulated_bf16_warning(platform: str, info: dict | None = None) -> str | None:
-    """pmcore.cpu.warn_bf16 (once per process unless `info` is given) where the frozen block is
+    """pmbench.cpu.warn_bf16 (once per process unless `info` is given) where the frozen block is
     to compute in bfloat16 on XLA:CPU: without native bfloat16 XLA converts the products, and
     the block runs slower than in float32 (AVX2-only AMD EPYC: 119 vs 46 ms at batch 1, 505 vs
     285 ms at B = 8). Returns the message, or None where there is nothing to say."""
@@ -49,7 +49,7 @@ def tune_host() -> dict:
     only cost overlap) or "on (a JAX backend was initialised before tune_host)")."""
     global _status
     if _status is None:
-        from pmcore.malloc import OFF_STATUS, tune_malloc
+        from pmbench.malloc import OFF_STATUS, tune_malloc
 
         malloc = tune_malloc()
         if malloc == OFF_STATUS:

@@ -1,6 +1,6 @@
 """`pmtorch bench`: training throughput, latency, the LLM block's achieved rate, memory.
 
-`run_bench(cfg, batch, steps, data, synthetic) -> dict` with pmcore.bench.BENCH_KEYS and the
+`run_bench(cfg, batch, steps, data, synthetic) -> dict` with pmbench.report.BENCH_KEYS and the
 details below. Train batch: `data` a folder of preprocessed scenes (index.json), else
 `synthetic` N synthetic scenes, else (both empty, or data == "anchor") the anchor batch of
 ANCHORS.md (three labelled real samples repeated [0, 1, 2, 0, 1, 2, 0, 1]).
@@ -18,7 +18,7 @@ import time
 import numpy as np
 import torch
 
-from pmcore import bench as pb
+from pmbench import batches as bb, goals as gl, report as rp, timing as tm
 from pmcore.contract import frame, model_arrays
 
 from .model import build_model, to_tensors
@@ -46,16 +46,16 @@ def _product(n: int, dtype):
 
 def matmul_size(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> int:
     """n, or a smaller power-of-two fraction of it where `repeat + 3` products of n would take
-    longer than pmcore.bench.MATMUL_BUDGET_S (bfloat16 on a CPU without native bfloat16)."""
+    longer than pmbench.timing.MATMUL_BUDGET_S (bfloat16 on a CPU without native bfloat16)."""
     def seconds(m):
-        return pb.time_calls(_product(m, dtype), 1, warmup=0)["median_s"]
+        return tm.time_calls(_product(m, dtype), 1, warmup=0)["median_s"]
 
-    return pb.fit_matmul_size(n, seconds, repeat + 3)
+    return tm.fit_matmul_size(n, seconds, repeat + 3)
 
 
 def matmul_gflops(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> float:
     """torch.mm(a, b, out=c) on (n, n) randn matrices, 3 warm-ups, median: GFLOP/s."""
-    t = pb.time_calls(_product(n, dtype), repeat, warmup=3)["median_s"]
+    t = tm.time_calls(_product(n, dtype), repeat, warmup=3)["median_s"]
     return 2.0 * n ** 3 / t / 1e9
 
 
@@ -80,7 +80,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
     B, S = kv.shape
     per_scene = kv.sum(1).long()
     T = int(per_scene.sum())
-    useful = pb.llm_flops(cfg.llm, T, int((per_scene ** 2).sum()))
+    useful = gl.llm_flops(cfg.llm, T, int((per_scene ** 2).sum()))
     stack = model.llm
 
     def base():  # LLMStack's own forward (layers, then the unit norm), whatever pack_tokens says
@@ -91,26 +91,21 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
             stack.norm(h)
 
     ways_wanted = ways
-    ways = {"model": (base, pb.llm_flops(cfg.llm, B * S, B * S * S)),
+    ways = {"model": (base, gl.llm_flops(cfg.llm, B * S, B * S * S)),
             "fast_padded": (lambda: fast_llm(stack, x, kv, pack_tokens=False),
-                            pb.llm_flops(cfg.llm, B * S, B * S * S)),
+                            gl.llm_flops(cfg.llm, B * S, B * S * S)),
             "fast_packed": (lambda: fast_llm(stack, x, kv, pack_tokens=True),
-                            pb.llm_flops(cfg.llm, T, B * S * S))}  # attention on the grid
+                            gl.llm_flops(cfg.llm, T, B * S * S))}  # attention on the grid
     out = {}
     with torch.no_grad():
         for name, (fn, flops) in ways.items():
             if ways_wanted is not None and name not in ways_wanted:
                 continue
-            t = pb.time_calls(fn, repeat, warmup=2)["median_s"]
+            t = tm.time_calls(fn, repeat, warmup=2)["median_s"]
             out[name] = {"ms_p50": t * 1e3, "gflop": flops / 1e9, "gflops_per_s": flops / t / 1e9,
                          "useful_gflops_per_s": useful / t / 1e9}
     return out
 
-
-def _use_fast_llm(model, cfg) -> bool:
-    """Whether the model's LLMStack runs packing.fast_llm (llm.pack_tokens; pmtorch.llm routes it)."""
-    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
-                getattr(model.llm, "handles_pack_tokens", False))
 
 
 def _latency_fns(model, arrays: dict):
@@ -138,12 +133,12 @@ def _latency_fns(model, arrays: dict):
 
 def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
     """(three-frame clip ms, one sub-scene with memory ms), eval, no grad, medians."""
-    return pb.latency_ms(_latency_fns(model, arrays), repeat)
+    return tm.latency_ms(_latency_fns(model, arrays), repeat)
 
 
 def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
-    """pmcore.bench.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
-    return pb.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
+    """pmbench.timing.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
+    return rp.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
 
 
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
@@ -156,22 +151,22 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     with the model's (report key "paired_latency").
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
-    from pmcore.malloc import tune_malloc
+    from pmbench.malloc import tune_malloc
 
-    cfg = pb.bench_config(cfg)
+    cfg = rp.bench_config(cfg)
     malloc = tune_malloc()
     threads = set_threads(threads)
     load0 = os.getloadavg()[0]
     t_start = time.time()
-    arrays_batch, dataset, source = pb.select_batch(cfg, batch, data, synthetic)
+    arrays_batch, dataset, source = bb.select_batch(cfg, batch, data, synthetic)
     arrays = model_arrays(arrays_batch)
     model = build_model(cfg, seed=0)
-    fast = _use_fast_llm(model, cfg)
+    fast = rp.uses_fast_llm(model, cfg)
     runner = wrap_model(model, DistInfo())
     opt = make_optimizer(model, cfg.train)
     repeat = max(1, steps)
 
-    train_t = pb.time_calls(lambda: train_step(runner, opt, arrays_batch, cfg), repeat)
+    train_t = tm.time_calls(lambda: train_step(runner, opt, arrays_batch, cfg), repeat)
     one = {k: v[:, :1] for k, v in arrays.items()}                       # batch 1, first scene
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
     paired = None if latency_baseline is None else \
@@ -180,7 +175,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     llm = llm_block_bench(model, cfg, frame(arrays, arrays["x_key_valid"].shape[0] - 1),
                           max(2, repeat // 2), [way] if quick else None) if cfg.llm.enabled else {}
     chosen = llm.get(way, {})
-    loader = pb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
+    loader = bb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
     mm = 512 if quick else 2048
     mm_bf16 = matmul_size(mm, torch.bfloat16)
     report = {
@@ -190,19 +185,19 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         "stream_step_ms_p50": stream_ms,
         "compile_s": 0.0,
         "compile_note": "torch eager: nothing is compiled",
-        "peak_rss_mb": pb.peak_rss_mb(),
+        "peak_rss_mb": tm.peak_rss_mb(),
         "llm_gflops_per_s": chosen.get("gflops_per_s"),
         "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
         "llm_block": llm,
         "matmul_gflops_per_s": matmul_gflops(mm),
         "matmul_bf16_gflops_per_s": matmul_gflops(mm_bf16, dtype=torch.bfloat16),
         "matmul_n": mm, "matmul_bf16_n": mm_bf16,
-        "tokens_padded_fraction": pb.tokens_padded_fraction(arrays_batch),
+        "tokens_padded_fraction": bb.tokens_padded_fraction(arrays_batch),
         "loader_samples_per_s": loader["samples_per_s"],
         "loader_shapes": loader["shapes"],
         "framework": f"torch {torch.__version__}", "threads": threads,
         "malloc": malloc,
-        **pb.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
+        **rp.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
     }
     if paired is not None:
         report["paired_latency"] = paired

@@ -366,7 +366,7 @@ def _static_shape(text: str) -> tuple[int, int]:
 
 
 def _bench(args) -> int:
-    from pmcore.bench import bench_cli
+    from pmbench.report import bench_cli
     from pmtorch.bench import run_bench
 
     return bench_cli(args, run_bench)
@@ -423,7 +423,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
                        help="pmtorch checkpoint (default: best, else last, in --out/checkpoints)")
         s.add_argument("--split", default=split)
     common(sub.add_parser("info", help="parameter counts per top-level module"), data=False)
-    from pmcore.bench_args import add_bench_arguments
+    from pmbench.args import add_bench_arguments
 
     b = sub.add_parser("bench", help="throughput, latency, LLM block rate")
     add_bench_arguments(b)
@@ -476,9 +476,9 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = build_parser(argv).parse_args(argv)
-    from pmcore.malloc import tune_malloc
+    from pmbench.malloc import tune_malloc
 
-    tune_malloc()  # freed tensors stay in the heap (pmcore/malloc.py); PM_MALLOC_TUNE=0: off
+    tune_malloc()  # freed tensors stay in the heap (pmbench/malloc.py); PM_MALLOC_TUNE=0: off
     if args.command in ("train", "eval", "predict", "stream"):
         _passive_openmp()
         from pmtorch.device import set_cpu_threads

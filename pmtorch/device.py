@@ -13,7 +13,7 @@ import os
 
 import torch
 
-from pmcore.cpu import warn_bf16
+from pmbench.cpu import warn_bf16
 from pmcore.errors import UserError
 
 __all__ = ["DeviceError", "npu_status", "select_device", "distributed_backend", "llm_autocast",
@@ -138,7 +138,7 @@ def distributed_backend(device: torch.device | str) -> str:
 
 
 def emulated_bf16_warning(device: torch.device | str, info: dict | None = None) -> str | None:
-    """pmcore.cpu.warn_bf16 (once per process unless `info` is given) where the frozen block is
+    """pmbench.cpu.warn_bf16 (once per process unless `info` is given) where the frozen block is
     to compute in bfloat16 on a CPU: without native bfloat16 torch emulates the products
     (F.linear ~20 GFLOP/s, torch.mm ~1 GFLOP/s on an AVX2-only AMD EPYC, against ~170 in
     float32). Returns the message, or None where there is nothing to say."""

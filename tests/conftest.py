@@ -54,7 +54,7 @@ def _memory_gb() -> float | None:
 
 def pytest_xdist_auto_num_workers(config):
     """`-n auto`: a worker per usable CPU, at most MAX_WORKERS and one per WORKER_MEMORY_GB."""
-    from pmcore.cpu import cpu_info   # framework-free
+    from pmbench.cpu import cpu_info   # framework-free
 
     info = cpu_info()
     n = min(info["usable_cpus"] or info["logical_cpus"] or 1, MAX_WORKERS)

@@ -10,9 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pmcore import bench as pb
+from pmbench import batches as bb, goals as gl, report as rp, timing as tm
+from pmbench.args import add_bench_arguments
+from pmbench.cpu import cpu_info
 from pmcore.config import load_config
-from pmcore.cpu import cpu_info
 from pmcore.llm_weights import random_llm_weights
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
@@ -30,12 +31,12 @@ SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_dims=[3
 
 
 def _tiny(overrides=(), **llm):
-    cfg = pb.bench_config(load_config("tiny", list(overrides)))
+    cfg = rp.bench_config(load_config("tiny", list(overrides)))
     return cfg.replace(llm=dataclasses.replace(cfg.llm, **llm)) if llm else cfg
 
 
 def _check_report(r: dict, compiled: bool):
-    for k in pb.BENCH_KEYS:
+    for k in rp.BENCH_KEYS:
         assert k in r, k
         if k == "compile_s" and not compiled:
             assert r[k] == 0.0
@@ -55,14 +56,14 @@ def test_llm_flops_matches_hand_count():
     # ANCHORS.md: about 70.8 MFLOP per token and frame in the Pangu layer. By hand:
     # q 1536x1536, k and v 1536x768, o 1536x1536, gate/up/down 1536x6144, 2 FLOPs per MAC.
     per_token = 2 * (1536 * 1536 + 2 * 1536 * 768 + 1536 * 1536 + 3 * 1536 * 6144)
-    assert pb.llm_flops(llm, 1, 0) == per_token
+    assert gl.llm_flops(llm, 1, 0) == per_token
     assert abs(per_token / 1e6 - 70.8) < 0.05
     # attention: (q k^T and p v) 2 * 2 * Hq * Dh per (query, key) pair
-    assert pb.llm_flops(llm, 0, 10) == 10 * 4 * 12 * 128
+    assert gl.llm_flops(llm, 0, 10) == 10 * 4 * 12 * 128
 
 
 def test_paired_latency_interleaves_and_takes_per_pair_ratios():
-    """pmcore.bench.paired_latency on a fake clock: calls alternate A B, B A, ... after the
+    """pmbench.timing.paired_latency on a fake clock: calls alternate A B, B A, ... after the
     warm-ups; on a machine whose speed drifts from one pair of calls to the next (x1.5 per
     pair here) each pair sees one speed, so the per-pair ratios are exact (timing all A calls,
     then all B calls, would read a ratio of 1.5 * 1.5^4 for the clip)."""
@@ -74,7 +75,7 @@ def test_paired_latency_interleaves_and_takes_per_pair_ratios():
             calls.append(name)
         return f
 
-    out = pb.paired_latency((make("a_clip", 3.0), make("a_step", 1.2)),
+    out = tm.paired_latency((make("a_clip", 3.0), make("a_step", 1.2)),
                             (make("b_clip", 2.0), make("b_step", 1.0)), repeat=4, warmup=1,
                             clock=lambda: now[0])
     assert calls[:2] == ["a_clip", "b_clip"]                              # warm-up
@@ -92,11 +93,11 @@ def test_bench_cli_rejects_a_latency_baseline_on_other_scenes(capsys):
     import argparse
 
     p = argparse.ArgumentParser()
-    pb.add_bench_arguments(p)
+    add_bench_arguments(p)
     args = p.parse_args(["--config", "pangumotion", "--latency-baseline", "realmotion",
                          "--latency-baseline-set", "data.agent_radius=100"])
     called = []
-    assert pb.bench_cli(args, lambda *a, **k: called.append(k)) == 2 and not called
+    assert rp.bench_cli(args, lambda *a, **k: called.append(k)) == 2 and not called
     assert "data.agent_radius" in capsys.readouterr().err
     args = p.parse_args(["--config", "tiny", "--latency-baseline", "tiny",
                          "--latency-baseline-set", "llm.kind=none"])
@@ -104,15 +105,15 @@ def test_bench_cli_rejects_a_latency_baseline_on_other_scenes(capsys):
 
     def fake(cfg, **kw):
         seen.update(kw)
-        return {k: 1.0 for k in pb.BENCH_KEYS}
+        return {k: 1.0 for k in rp.BENCH_KEYS}
 
-    assert pb.bench_cli(args, fake) == 0
+    assert rp.bench_cli(args, fake) == 0
     assert seen["latency_baseline"].llm.kind == "none"
 
 
 def test_tokens_padded_fraction_and_wide_batch():
     cfg = load_config("tiny")
-    w = pb.wide_batch(cfg, 8)
+    w = bb.wide_batch(cfg, 8)
     n = w["x_key_valid"][0].sum(-1)
     m = w["lane_key_valid"][0].sum(-1)
     assert n.min() == 10 and n.max() == 80 and m.min() == 40 and m.max() == 200
@@ -120,22 +121,22 @@ def test_tokens_padded_fraction_and_wide_batch():
     M = w["lane_key_valid"].shape[-1]
     assert (N, M) == (80, 208)                      # buckets of 8 and 16
     real = G * (n.sum() + m.sum())
-    assert pb.tokens_padded_fraction(w) == pytest.approx(1 - real / (G * B * (N + M)))
+    assert bb.tokens_padded_fraction(w) == pytest.approx(1 - real / (G * B * (N + M)))
 
 
 def test_time_calls_counts_calls():
     calls = []
-    t = pb.time_calls(lambda: calls.append(1), repeat=5, warmup=2)
+    t = tm.time_calls(lambda: calls.append(1), repeat=5, warmup=2)
     assert len(calls) == 7 and len(t["times_s"]) == 5 and t["median_s"] >= 0
 
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason=f"real AV2 samples not found at {SHARED}")
 def test_anchor_batch_matches_anchors_md():
-    b = pb.anchor_batch(load_config("tiny"), 8)
+    b = bb.anchor_batch(load_config("tiny"), 8)
     # ANCHORS.md "Inputs": agents 25/23/27, 13/12/13, 18/17/20; lanes 63, 53, 71.
     agents = np.array([[25, 13, 18], [23, 12, 17], [27, 13, 20]])
     lanes = np.array([63, 53, 71])
-    order = list(pb.ANCHOR_ORDER)
+    order = list(bb.ANCHOR_ORDER)
     np.testing.assert_array_equal(b["x_key_valid"].sum(-1), agents[:, order])
     np.testing.assert_array_equal(b["lane_key_valid"].sum(-1)[0], lanes[order])
     assert b["x_key_valid"].shape == (3, 8, 32) and b["lane_key_valid"].shape == (3, 8, 80)
@@ -151,7 +152,7 @@ def _torch_stack(cfg):
 
 
 def _valid(cfg):
-    w = pb.wide_batch(cfg, 4)                        # widely different sizes: much padding
+    w = bb.wide_batch(cfg, 4)                        # widely different sizes: much padding
     return np.concatenate([w["x_key_valid"][1], w["lane_key_valid"][1]], 1)
 
 
@@ -434,7 +435,7 @@ def test_torch_model_need_memory_false_same_heads(pack, layers):
     cfg = _tiny(["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
                  "model.agent_drop_path=0.0"], pack_tokens=pack, layers=layers)
     model = build_model(cfg, seed=0).eval()
-    arrays = model_arrays(pb.wide_batch(cfg, 3))
+    arrays = model_arrays(bb.wide_batch(cfg, 3))
     with torch.no_grad():
         full, mem = model(frame(arrays, 0), None)
         last, none = model(frame(arrays, 0), None, need_memory=False)
@@ -562,7 +563,7 @@ def test_jax_packed_and_padded_query_subset(layers):
     cfg = _tiny(layers=layers)
     stack = LLMStack(cfg.llm, rngs=nnx.Rngs(0))
     load_llm_tensors(stack, random_llm_weights(cfg.llm, 0), cfg.llm)
-    w = pb.wide_batch(cfg, 4)
+    w = bb.wide_batch(cfg, 4)
     n = w["x_key_valid"].shape[-1]
     kv = jnp.asarray(_valid(cfg))
     x = jax.random.normal(jax.random.key(0), kv.shape + (cfg.llm.hidden_size,))
@@ -607,7 +608,7 @@ def test_jax_model_need_memory_false_same_heads(pack):
     cfg = _tiny(["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
                  "model.agent_drop_path=0.0"], pack_tokens=pack, layers=[0, 1])
     model = build_model(cfg, seed=0)
-    f = {k: jnp.asarray(v) for k, v in frame(model_arrays(pb.wide_batch(cfg, 3)), 0).items()}
+    f = {k: jnp.asarray(v) for k, v in frame(model_arrays(bb.wide_batch(cfg, 3)), 0).items()}
     full, mem = model(f, None)
     last, none = model(f, None, need_memory=False, taps=True)
     assert none is None and mem is not None

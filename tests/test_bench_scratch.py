@@ -1,4 +1,4 @@
-"""pmcore.bench: the scratch folders of the bench datasets are removed when the process exits
+"""pmbench.batches: the scratch folders of the bench datasets are removed when the process exits
 (every bench run used to leave one behind in the temporary directory)."""
 
 import os
@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 _PROBE = r"""
-from pmcore.bench import synthetic_dataset
+from pmbench.batches import synthetic_dataset
 from pmcore.config import load_config
 ds = synthetic_dataset(load_config("tiny"), 2)
 assert len(ds) == 2, len(ds)

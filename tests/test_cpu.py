@@ -13,7 +13,7 @@ import warnings
 import pytest
 
 from parity import bench as parb
-from pmcore import bench as pb
+from pmbench import timing as tm
 from pmcore import cpu
 
 SPR = ("processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) Processor\n"
@@ -92,13 +92,13 @@ def test_fit_matmul_size_shrinks_only_slow_products():
         return seconds
 
     # fp32 at 100 GFLOP/s: 13 products of 2048^3 take 2.2 s, within the 20 s budget
-    assert pb.fit_matmul_size(2048, rate(100.0), 13) == 2048
+    assert tm.fit_matmul_size(2048, rate(100.0), 13) == 2048
     assert asked == [256, 256]                     # judged on the smallest size only
     # emulated bf16 at 1 GFLOP/s: 2048 would be 223 s, 1024 28 s, 512 3.5 s
-    assert pb.fit_matmul_size(2048, rate(1.0), 13) == 512
+    assert tm.fit_matmul_size(2048, rate(1.0), 13) == 512
     # slower still: never below the smallest size
-    assert pb.fit_matmul_size(2048, rate(0.001), 13) == 256
-    assert pb.fit_matmul_size(512, rate(1.0), 13, budget_s=100.0) == 512
+    assert tm.fit_matmul_size(2048, rate(0.001), 13) == 256
+    assert tm.fit_matmul_size(512, rate(1.0), 13, budget_s=100.0) == 512
 
 
 def test_torch_emulated_bf16_warning(tmp_path):

@@ -24,7 +24,7 @@ def _cfg(pack: bool, name: str = "tiny"):
 
 
 def _batch(cfg, wide: bool = False):
-    from pmcore.bench import wide_batch
+    from pmbench.batches import wide_batch
     from pmcore.contract import model_arrays
     from pmjax.testing import random_batch
 

@@ -1,7 +1,7 @@
 """`parity bench` (issue 6): both twins' benches as child processes, merged side by side.
 
 The end-to-end test runs `parity bench` once on a narrow tiny model in quick mode and checks
-the merged report: every pmcore.bench.BENCH_KEYS key present and positive for both twins, and
+the merged report: every pmbench.report.BENCH_KEYS key present and positive for both twins, and
 every ratio recomputed by hand from the two child reports (no timing assertions)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 
 from parity import bench as parb
 from parity.cli import main
-from pmcore import bench as pb
+from pmbench import report as rp
 from pmcore.config import load_config
 
 # One sub-scene, one agent level, one block per stage: the jax child's XLA compiles stay short.
@@ -46,7 +46,7 @@ def merged(tmp_path_factory):
 def test_parity_bench_both_twins(merged):
     assert list(merged["twins"]) == ["jax", "torch"] and merged["errors"] == {}
     for twin, r in merged["twins"].items():
-        for k in pb.BENCH_KEYS:
+        for k in rp.BENCH_KEYS:
             assert k in r, (twin, k)
             if k == "compile_s" and twin == "torch":
                 assert r[k] == 0.0            # eager: nothing compiled
@@ -57,7 +57,7 @@ def test_parity_bench_both_twins(merged):
     j, t = merged["twins"]["jax"], merged["twins"]["torch"]
     assert j["shape_GBNM"] == t["shape_GBNM"]
     assert j["tokens_padded_fraction"] == t["tokens_padded_fraction"]
-    for k in pb.BENCH_KEYS:
+    for k in rp.BENCH_KEYS:
         want = None if k == "compile_s" else j[k] / t[k]   # torch compile_s is 0
         assert merged["ratios"][k] == want, k
     # each twin's train ratio divides by the mean of the torch matmul probes around its run
@@ -100,7 +100,7 @@ def test_torch_matmul_probe_reads_a_rate():
 
 
 def _report(**kw):
-    r = {k: 1.0 for k in pb.BENCH_KEYS}
+    r = {k: 1.0 for k in rp.BENCH_KEYS}
     r.update(compute_dtype="float32", matmul_bf16_gflops_per_s=400.0, **kw)
     return r
 
@@ -147,7 +147,7 @@ def test_format_report_lists_every_key():
          "twins": {"jax": _report(), "torch": _report(compile_s=0.0)}}
     m["goals"] = {t: parb.twin_ratios(t, r, 200.0) for t, r in m["twins"].items()}
     text = parb.format_report(m)
-    for k in pb.BENCH_KEYS + ("train_over_upstream", "llm_over_matmul_dtype", "jax/torch"):
+    for k in rp.BENCH_KEYS + ("train_over_upstream", "llm_over_matmul_dtype", "jax/torch"):
         assert k in text, k
 
 
