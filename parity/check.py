@@ -43,12 +43,10 @@ status 1 on any failure.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 import fnmatch
 import functools
-import json
 import warnings
 from pathlib import Path
 
@@ -57,7 +55,7 @@ import numpy as np
 __all__ = ["Row", "DEFAULT_TOLS", "FLOAT64_TOLS", "PRECISIONS", "DEFAULT_PRECISION",
            "MAX_POOLED", "MAX_POOL_BUDGET", "behind_max_pool", "precision_scope",
            "float64_pair", "float64_batch", "parity_config", "build_pair", "forward_rows",
-           "train_rows", "run_check", "format_table", "first_failure", "main_check", "load_batch"]
+           "train_rows", "run_check", "format_table", "first_failure", "load_batch"]
 
 from parity.precision import DEFAULT_PRECISION, PRECISIONS  # noqa: E402 (re-exported)
 # Parameters whose gradient passes through a max over points (the lane encoder's two
@@ -372,90 +370,3 @@ def format_table(rows: list[Row]) -> str:
         lines.append(f"{r.name:<{w}}  {shape:<18} {r.max_abs:>10.3g} {r.max_rel:>10.3g} "
                      f"{tol:>8}  {'ok' if r.ok else 'FAIL'}{'  ' + r.note if r.note else ''}")
     return "\n".join(lines)
-
-
-def _parse_tols(items) -> dict[str, float]:
-    out = {}
-    for it in items or ():
-        if "=" not in it:
-            raise ValueError(f"--tol {it!r}: expected tap=value")
-        k, v = it.split("=", 1)
-        out[k.strip()] = float(v)
-    return out
-
-
-# XLA CPU options that cut compile time by about half for these graphs (the cost of a check
-# is mostly compiling the three-frame forward and forward + backward): no fusion emitters, no
-# LLVM optimisation. Applied by `parity check` unless XLA_FLAGS is already set or
-# --xla-defaults is given; numerics stay float32 (the check's rows show the effect, if any).
-FAST_COMPILE_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_backend_optimization_level=0 "
-                      "--xla_llvm_disable_expensive_passes=true")
-
-
-def use_fast_compile() -> bool:
-    """Sets XLA_FLAGS to FAST_COMPILE_FLAGS when unset; effective only before JAX's first
-    computation in this process. True when set here."""
-    import os
-
-    if os.environ.get("XLA_FLAGS"):
-        return False
-    os.environ["XLA_FLAGS"] = FAST_COMPILE_FLAGS
-    return True
-
-
-def _write_json(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj, indent=1))
-
-
-def _report(cfg_name: str, direction: str, rows: list[Row], width: str = "full",
-            precision: str = DEFAULT_PRECISION) -> dict:
-    bad = first_failure(rows)
-    return {"config": cfg_name, "direction": direction, "width": width,
-            "precision": precision, "ok": bad is None,
-            "first_failure": None if bad is None else bad.name,
-            "rows": [dataclasses.asdict(r) for r in rows]}
-
-
-def main_check(args) -> int:
-    """`parity check`: one preset and direction prints the table, several a line per check."""
-    if not getattr(args, "xla_defaults", False):
-        use_fast_compile()
-    from parity import sweep
-
-    names = sweep.resolve_names(["all"] if getattr(args, "all", False) else args.config)
-    directions = ["torch2jax", "jax2torch"] if args.direction == "both" else [args.direction]
-    width = getattr(args, "width", "full")
-    if args.weights is not None and (len(names) > 1 or directions != ["torch2jax"]):
-        raise ValueError("--weights is a pmtorch checkpoint of one preset: give one --config "
-                         "and --direction torch2jax")
-    kw = dict(weights=args.weights, tols=_parse_tols(args.tol), seed=args.seed,
-              precision=getattr(args, "precision", DEFAULT_PRECISION),
-              train=not getattr(args, "forward_only", False), overrides=args.set,
-              batch_fn=lambda c: load_batch(c, args.data, args.synthetic, args.seed))
-    if len(names) == 1 and len(directions) == 1:
-        s, rows = sweep.check_one(names[0], directions[0], width, **kw)
-        print(format_table(rows))
-        if args.json is not None:
-            _write_json(args.json, _report(names[0], directions[0], rows, width, kw["precision"]))
-        bad = first_failure(rows)
-        if bad is not None:
-            print(f"FAILED: {s.failed} of {len(rows)} rows; first failing tap: {bad.name} "
-                  f"(max abs {bad.max_abs:.3g}, tol {bad.tol:g})")
-            return 1
-        print(f"ok: {len(rows)} rows within tolerance ({directions[0]}, {kw['precision']})")
-        return 0
-    reports, n_bad = [], 0
-    w = max(len(n) for n in names)
-    for name in names:
-        for d in directions:
-            s, rows = sweep.check_one(name, d, width, **kw)
-            n_bad += not s.ok
-            print(sweep.summary_line(s, w), flush=True)
-            reports.append(_report(name, d, rows, width, kw["precision"]))
-    n = len(names) * len(directions)
-    if args.json is not None:
-        _write_json(args.json, {"ok": n_bad == 0, "checks": reports})
-    print(f"{'FAILED' if n_bad else 'ok'}: {n - n_bad} of {n} checks within tolerance "
-          f"({width} width, {kw['precision']})")
-    return 1 if n_bad else 0

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from parity import naming
+from parity import naming, twins
 
-__all__ = ["torch_ckpt_to_jax", "jax_ckpt_to_torch"]
+__all__ = ["torch_ckpt_to_jax", "jax_ckpt_to_torch", "save_jax_checkpoint"]
 
 
 def _param_names(t, cfg):
@@ -56,7 +56,6 @@ def torch_ckpt_to_jax(src, dst) -> Path:
     from flax import nnx
     from safetensors.torch import load_file
 
-    from parity import twins
     from pmcore.config import config_from_dict
     from pmjax.checkpoint import Checkpointer
     from pmjax.train import Trainer
@@ -165,3 +164,14 @@ def jax_ckpt_to_torch(src, dst) -> Path:
         if extra.get("rng") is not None:
             torch.set_rng_state(torch.tensor(extra["rng"], dtype=torch.uint8))
         return Path(save_checkpoint(dst, t, opt, meta=side))
+
+
+def save_jax_checkpoint(torch_model, dst, meta: dict) -> Path:
+    """Writes torch_model's values as a pmjax checkpoint directory `dst` (fresh optimizer)."""
+    import tempfile
+
+    from pmtorch.checkpoint import save_checkpoint
+
+    with tempfile.TemporaryDirectory() as tmp:
+        save_checkpoint(Path(tmp) / "ck", torch_model, None, meta=meta)
+        return torch_ckpt_to_jax(Path(tmp) / "ck", dst)

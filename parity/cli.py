@@ -7,7 +7,7 @@
     parity convert upstream CKPT DST --config NAME [--framework torch|jax]
     parity check --config NAME [NAME ...] | --all  [--weights FILE] [--data DIR | --synthetic N]
                  [--json FILE] [--direction torch2jax|jax2torch|both] [--width full|ci]
-                 [--precision float64|float32] [--tol tap=value] [--forward-only]
+                 [--precision float64|float32] [--tol tap=value] [--forward-only] [--fast-compile]
     parity bench --config NAME --batch B --steps N [--data DIR | --synthetic N] [--json FILE]
                  [--twins jax,torch] [--llm config|both]    (parity.bench)
 """
@@ -102,9 +102,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--forward-only", action="store_true",
                    help="compare the forward taps only (skip loss, gradients and the step)")
-    c.add_argument("--xla-defaults", action="store_true",
-                   help="keep XLA's default compile options (otherwise, with XLA_FLAGS unset, "
-                   "parity.check.FAST_COMPILE_FLAGS: about half the compile time)")
+    c.add_argument("--fast-compile", action="store_true",
+                   help="set XLA_FLAGS (when unset) for this process to "
+                   "parity.precision.FAST_COMPILE_FLAGS: about half the compile time, float32 "
+                   "numerics unchanged within the tolerances (default: XLA's own options)")
     _add_bench_parser(sub)
     return ap
 
@@ -137,9 +138,9 @@ def _convert(args) -> int:
         print(f"wrote {path} ({args.what} layers {args.layers})")
         return 0
     if args.what in ("torch2jax", "jax2torch"):
-        from parity import twins
+        from parity import ckpt
 
-        path = (twins.torch_ckpt_to_jax if args.what == "torch2jax" else twins.jax_ckpt_to_torch)(
+        path = (ckpt.torch_ckpt_to_jax if args.what == "torch2jax" else ckpt.jax_ckpt_to_torch)(
             args.src, args.dst)
         print(f"wrote {path}")
         return 0
@@ -165,11 +166,9 @@ def _main(argv: list[str]) -> int:
         from parity.bench import main_bench
 
         return main_bench(args)
-    from parity import check
-    from pmjax.host import tune_host
+    from parity import sweep
 
-    tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
-    return check.main_check(args)
+    return sweep.main_check(args)
 
 
 if __name__ == "__main__":

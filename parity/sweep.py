@@ -12,12 +12,17 @@ compile of each checked program (parity.check, parity.train_parts).
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import time
+from pathlib import Path
 
+from parity import check
+from parity.precision import FAST_COMPILE_FLAGS
 from pmcore.config import Config, list_presets, load_config
 
 __all__ = ["CI_MODEL", "CI_LLM", "ci_width", "resolve_names", "Summary", "check_one",
-           "worst_by_kind", "summary_line", "WIDTHS"]
+           "worst_by_kind", "summary_line", "WIDTHS", "main_check"]
 
 WIDTHS = ("full", "ci")
 CI_MODEL = {"embed_dim": 32, "num_heads": 4, "agent_dims": (8, 16, 32), "agent_heads": (1, 2, 4)}
@@ -92,8 +97,6 @@ def check_one(name: str, direction: str, width: str = "full", *, overrides=(), b
               **kw) -> tuple[Summary, list]:
     """(Summary, rows) of run_check for preset `name`. batch_fn(cfg) gives the batch (default
     check.load_batch(cfg, seed=kw seed)); kw go to check.run_check."""
-    from parity import check
-
     if width not in WIDTHS:
         raise ValueError(f"width must be one of {WIDTHS}, got {width!r}")
     start = time.perf_counter()
@@ -115,3 +118,69 @@ def summary_line(s: Summary, name_width: int = 26) -> str:
     return (f"{s.config:<{name_width}} {s.direction:<9} {s.width:<4} {s.precision:<7} {verdict} "
             f"{s.rows} rows  "
             f"{worst}  {s.seconds:.1f} s")
+
+
+def _parse_tols(items) -> dict[str, float]:
+    out = {}
+    for it in items or ():
+        if "=" not in it:
+            raise ValueError(f"--tol {it!r}: expected tap=value")
+        k, v = it.split("=", 1)
+        out[k.strip()] = float(v)
+    return out
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj, indent=1))
+
+
+def _check_report(cfg_name: str, direction: str, rows: list[check.Row], width: str = "full",
+            precision: str = check.DEFAULT_PRECISION) -> dict:
+    bad = check.first_failure(rows)
+    return {"config": cfg_name, "direction": direction, "width": width,
+            "precision": precision, "ok": bad is None,
+            "first_failure": None if bad is None else bad.name,
+            "rows": [dataclasses.asdict(r) for r in rows]}
+
+
+def main_check(args) -> int:
+    """`parity check`: one preset and direction prints the table, several a line per check."""
+    if getattr(args, "fast_compile", False) and not os.environ.get("XLA_FLAGS"):
+        os.environ["XLA_FLAGS"] = FAST_COMPILE_FLAGS   # before JAX's first computation
+    names = resolve_names(["all"] if getattr(args, "all", False) else args.config)
+    directions = ["torch2jax", "jax2torch"] if args.direction == "both" else [args.direction]
+    width = getattr(args, "width", "full")
+    if args.weights is not None and (len(names) > 1 or directions != ["torch2jax"]):
+        raise ValueError("--weights is a pmtorch checkpoint of one preset: give one --config "
+                         "and --direction torch2jax")
+    kw = dict(weights=args.weights, tols=_parse_tols(args.tol), seed=args.seed,
+              precision=getattr(args, "precision", check.DEFAULT_PRECISION),
+              train=not getattr(args, "forward_only", False), overrides=args.set,
+              batch_fn=lambda c: check.load_batch(c, args.data, args.synthetic, args.seed))
+    if len(names) == 1 and len(directions) == 1:
+        s, rows = check_one(names[0], directions[0], width, **kw)
+        print(check.format_table(rows))
+        if args.json is not None:
+            _write_json(args.json, _check_report(names[0], directions[0], rows, width, kw["precision"]))
+        bad = check.first_failure(rows)
+        if bad is not None:
+            print(f"FAILED: {s.failed} of {len(rows)} rows; first failing tap: {bad.name} "
+                  f"(max abs {bad.max_abs:.3g}, tol {bad.tol:g})")
+            return 1
+        print(f"ok: {len(rows)} rows within tolerance ({directions[0]}, {kw['precision']})")
+        return 0
+    reports, n_bad = [], 0
+    w = max(len(n) for n in names)
+    for name in names:
+        for d in directions:
+            s, rows = check_one(name, d, width, **kw)
+            n_bad += not s.ok
+            print(summary_line(s, w), flush=True)
+            reports.append(_check_report(name, d, rows, width, kw["precision"]))
+    n = len(names) * len(directions)
+    if args.json is not None:
+        _write_json(args.json, {"ok": n_bad == 0, "checks": reports})
+    print(f"{'FAILED' if n_bad else 'ok'}: {n - n_bad} of {n} checks within tolerance "
+          f"({width} width, {kw['precision']})")
+    return 1 if n_bad else 0

@@ -1,12 +1,11 @@
-"""Whole-model conversion between the twins (through parity.naming), and trained checkpoints.
+"""Whole-model conversion between the twins (through parity.naming); parity.ckpt builds the
+checkpoint converters on it.
 
 `jax_skeleton(cfg)` is an abstract pmjax PanguMotion (shapes only, no initialisation cost):
 the converters assign every leaf, so nothing of an initialised model would survive anyway.
 """
 
 from __future__ import annotations
-
-from pathlib import Path
 
 from parity import naming
 
@@ -55,39 +54,3 @@ def jax_to_torch_model(jax_model, cfg, torch_only: dict | None = None):
     naming.jax_to_torch(jax_model, t, torch_only)
     t.llm_sha256 = getattr(jax_model, "llm_identity", "")
     return t
-
-
-def _jax_checkpoint():
-    try:
-        from pmjax import checkpoint
-    except ModuleNotFoundError:
-        raise ValueError("pmjax/checkpoint.py is not written yet: torch <-> jax checkpoint "
-                         "conversion needs its save/restore functions") from None
-    return checkpoint
-
-
-def save_jax_checkpoint(torch_model, dst, meta: dict):
-    """Writes torch_model's values as a pmjax checkpoint directory `dst` (fresh optimizer)."""
-    import tempfile
-
-    from pmtorch.checkpoint import save_checkpoint
-
-    with tempfile.TemporaryDirectory() as tmp:
-        save_checkpoint(Path(tmp) / "ck", torch_model, None, meta=meta)
-        return torch_ckpt_to_jax(Path(tmp) / "ck", dst)
-
-
-def torch_ckpt_to_jax(src, dst):
-    """`parity convert torch2jax SRC DST` (parity.ckpt)."""
-    _jax_checkpoint()
-    from parity.ckpt import torch_ckpt_to_jax as f
-
-    return f(src, dst)
-
-
-def jax_ckpt_to_torch(src, dst):
-    """`parity convert jax2torch SRC DST` (parity.ckpt)."""
-    _jax_checkpoint()
-    from parity.ckpt import jax_ckpt_to_torch as f
-
-    return f(src, dst)

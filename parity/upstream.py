@@ -174,9 +174,9 @@ def convert_checkpoint(ckpt, dst, config: str, overrides=(), framework: str = "t
         from pmtorch.checkpoint import save_checkpoint
 
         return Path(save_checkpoint(dst, model, None, meta=meta))
-    from parity import twins
+    from parity import ckpt
 
-    return twins.save_jax_checkpoint(model, dst, meta)
+    return ckpt.save_jax_checkpoint(model, dst, meta)
 
 
 # Upstream's batch keys (Av2Dataset + collate_fn, one dict per frame) -> ours

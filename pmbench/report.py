@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import os
 import time
+from pathlib import Path
 
 from pmcore.config import Config
 
@@ -20,7 +21,7 @@ from .cpu import cpu_info
 from .timing import paired_latency
 
 __all__ = ["BENCH_KEYS", "bench_config", "paired_against", "uses_fast_llm", "run_metadata",
-           "bench_cli", "write_json_report"]
+           "latency_metadata", "format_latency", "bench_cli", "write_json_report"]
 
 # Every key a bench report holds (pmjax and pmtorch alike).
 BENCH_KEYS = ("train_samples_per_s", "infer_ms_p50", "stream_step_ms_p50", "compile_s",
@@ -70,6 +71,32 @@ def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
         meta["llm_note"] = "llm.kind = none: no LLM block"
     return meta
 
+def latency_metadata(cfg: Config, load_start: float, t_start: float) -> dict:
+    """The metadata of a `--latency` report: the config, CPU, machine load, wall clock."""
+    return {"config": cfg.name, "latency_sample": "00a0ec58 (B = 1, second sub-scene, memory "
+            "of the first)", "loadavg_1m_start": load_start, "loadavg_1m_end": os.getloadavg()[0],
+            "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(t_start)),
+            "wall_s": time.time() - t_start, "cpu": cpu_info()}
+
+
+def format_latency(report: dict) -> list[str]:
+    """One line per preset and runtime of a `--latency` report (p50, p99 ms)."""
+    lines = []
+    for preset, rep in report["stream_latency"].items():
+        for name, v in rep.items():
+            if isinstance(v, dict) and "p50_ms" in v:
+                lines.append(f"{preset:14s} {name:30s} p50 {v['p50_ms']:8.2f} ms  "
+                             f"p99 {v['p99_ms']:8.2f} ms")
+        if "ort_speedup_p50" in rep:
+            lines.append(f"{preset:14s} {'ORT speed-up over eager (p50)':30s} "
+                         f"{rep['ort_speedup_p50']:.3g}x")
+        o = rep["online"]
+        lines.append(f"{preset:14s} {'online overhead':30s} build {o['build_ms_p50']:.2f} ms, "
+                     f"forecast {o['forecast_ms_p50']:.2f} ms around a {o['model_ms_p50']:.2f} "
+                     f"ms model step: {100 * o['overhead_fraction']:.1f} %")
+    return lines
+
+
 def bench_cli(args, run_bench) -> int:
     """Runs a twin's run_bench from parsed add_bench_arguments flags; prints a summary, writes
     --json. Returns the exit status (2 with the reason on stderr for a missing input)."""
@@ -82,6 +109,8 @@ def bench_cli(args, run_bench) -> int:
     extra = {"quick": True} if getattr(args, "quick", False) else {}
     if getattr(args, "threads", 0):
         extra["threads"] = args.threads
+    if getattr(args, "latency", False):
+        extra["latency"] = True
     if getattr(args, "latency_baseline", None):
         base = load_config(args.latency_baseline, args.latency_baseline_set)
         if base.data != cfg.data:
@@ -98,6 +127,10 @@ def bench_cli(args, run_bench) -> int:
     except FileNotFoundError as e:
         print(f"bench: error: {e} (pass --data DIR or --synthetic N)", file=sys.stderr)
         return 2
+    if "stream_latency" in report:
+        print("\n".join(format_latency(report)))
+        write_json_report(report, args.json)
+        return 0
     for k in BENCH_KEYS:
         v = report.get(k)
         print(f"{k:24s} {v:.4g}" if isinstance(v, float) else f"{k:24s} {v}")

@@ -28,7 +28,7 @@ from .packing import fast_llm, store_frozen
 
 
 __all__ = ["run_bench", "matmul_gflops", "matmul_size", "llm_block_bench", "forward_fns",
-           "compiled_shapes"]
+           "compiled_shapes", "stream_latency"]
 
 
 def _product(n: int, dtype):
@@ -188,10 +188,45 @@ def _train(model, cfg, batch: dict, repeat: int, prng_impl=None) -> dict:
             "shapes": compiled_shapes(trainer.train_step), "model": trainer.model}
 
 
+def stream_latency(cfgs, repeat: int, variants=None) -> dict:
+    """pmbench.latency's report for each config of `cfgs` (its name the key): the jitted
+    stream step ("jax_jit"; compiled first) and the online path's overhead around pmjax's
+    Forecaster. `variants` is pmtorch's (ONNX Runtime options) and unused here."""
+    from pmbench import latency as lt
+
+    from .model import Forecaster
+
+    out = {}
+    for cfg in cfgs:
+        cfg = rp.bench_config(cfg)
+        model = build_model(cfg, seed=0)
+        model.eval()
+        frames = [{k: jnp.asarray(v) for k, v in f.items()} for f in lt.stream_frames(cfg)]
+        _, state = nnx.split(model)
+        first, step, _ = forward_fns(model)
+        _, mem = first(state, frames[0])
+        rep = lt.interleaved({"jax_jit": lambda: _block(step(state, frames[1], mem))}, repeat)
+        rep["online"] = lt.online_overhead(cfg, lambda: Forecaster(model), max(5, repeat // 2))
+        rep["frame_NM"] = [int(frames[1]["x_key_valid"].shape[1]),
+                           int(frames[1]["lane_key_valid"].shape[1])]
+        out[cfg.name] = rep
+    return out
+
+
+def latency_report(cfg, steps: int, latency_baseline=None, quick=False) -> dict:
+    """`pmjax bench --latency`: stream_latency of the config (and --latency-baseline)."""
+    load0, t_start = os.getloadavg()[0], time.time()
+    cfgs = [cfg] + ([latency_baseline] if latency_baseline is not None else [])
+    return {"stream_latency": stream_latency(cfgs, 3 if quick else max(steps, 20)),
+            "framework": f"jax {jax.__version__}", "devices": [str(d) for d in jax.devices()],
+            **rp.latency_metadata(cfg, load0, t_start)}
+
+
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
               loader_batches: int = 20, quick: bool = False, prng_impl: str | None = None,
-              latency_baseline=None) -> dict:
-    """The bench report (see module doc); every timing in one process.
+              latency_baseline=None, latency: bool = False) -> dict:
+    """The bench report (see module doc); every timing in one process. latency: the
+    deployment latency report instead (latency_report).
 
     latency_baseline: a Config (e.g. realmotion) whose batch-1 latency is timed interleaved
     with the model's (report key "paired_latency"; its programs compile first).
@@ -202,6 +237,8 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     from .host import tune_host
 
     host = tune_host()   # the CLI called it first; a library caller gets what is still possible
+    if latency:
+        return latency_report(cfg, steps, latency_baseline, quick)
     cfg = rp.bench_config(cfg)
     load0 = os.getloadavg()[0]
     t_start = time.time()

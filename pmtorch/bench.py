@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import time
+from typing import Callable
 
 import numpy as np
 import torch
@@ -26,7 +27,8 @@ from .optim import make_optimizer
 from .packing import fast_llm
 from .train import DistInfo, train_step, wrap_model
 
-__all__ = ["run_bench", "set_threads", "matmul_gflops", "matmul_size", "llm_block_bench"]
+__all__ = ["run_bench", "set_threads", "matmul_gflops", "matmul_size", "llm_block_bench",
+           "ORT_VARIANTS", "ort_session", "stream_latency"]
 
 
 def set_threads(n: int | None = None) -> int:
@@ -141,10 +143,151 @@ def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
     return rp.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
 
 
+# ONNX Runtime session options tried by `stream_latency` (name: (export shapes, graph
+# optimization level, intra-op threads (0: every core), execution mode, allow spinning,
+# onnxruntime.transformers fusions)); "" is the chosen one, reported as "onnxruntime".
+ORT_VARIANTS = {
+    "": ("dynamic", "all", 0, "sequential", False, False),
+    "spinning": ("dynamic", "all", 0, "sequential", True, False),
+    "extended": ("dynamic", "extended", 0, "sequential", False, False),
+    "basic": ("dynamic", "basic", 0, "sequential", False, False),
+    "disabled": ("dynamic", "disabled", 0, "sequential", False, False),
+    "intra1": ("dynamic", "all", 1, "sequential", False, False),
+    "parallel": ("dynamic", "all", 0, "parallel", False, False),
+    "static": ("static", "all", 0, "sequential", False, False),
+    "fused": ("dynamic", "all", 0, "sequential", False, True),
+}
+
+
+def ort_session(path, level: str = "all", intra: int = 0, mode: str = "sequential",
+                spinning: bool = False):
+    """An onnxruntime CPU InferenceSession of `path` with the given SessionOptions."""
+    import onnxruntime as ort
+
+    o = ort.SessionOptions()
+    o.graph_optimization_level = {
+        "disabled": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
+        "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+        "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+        "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}[level]
+    o.intra_op_num_threads = intra or len(os.sched_getaffinity(0))
+    if mode == "parallel":
+        o.execution_mode = ort.ExecutionMode.ORT_PARALLEL
+        o.inter_op_num_threads = 2
+    o.add_session_config_entry("session.intra_op.allow_spinning", "1" if spinning else "0")
+    return ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+
+
+def _fuse(path, cfg, out):
+    """onnxruntime.transformers' graph fusions of `path` written to `out`; returns the fused
+    operator counts (the fusions that found their pattern)."""
+    from onnxruntime.transformers.optimizer import optimize_model
+
+    m = optimize_model(str(path), model_type="bert", num_heads=cfg.llm.num_heads or 0,
+                       hidden_size=cfg.llm.hidden_size or 0, opt_level=0)
+    m.save_model_to_file(str(out))
+    return {k: v for k, v in m.get_fused_operator_statistics().items() if v}
+
+
+def _ort_step(sessions, frames) -> Callable[[], object]:
+    """The ONNX stream step on frames[1] with the memory of the first graph on frames[0]."""
+    from .export import MEMORY_KEYS
+    from .model import INPUT_FIELDS
+
+    first, step = sessions
+    res = dict(zip([o.name for o in first.get_outputs()],
+                   first.run(None, {k: frames[0][k] for k in INPUT_FIELDS})))
+    feed = {k: frames[1][k] for k in INPUT_FIELDS} | {f"mem_{k}": res[f"new_{k}"]
+                                                     for k in MEMORY_KEYS}
+    return lambda: step.run(None, feed)
+
+
+def stream_latency(cfgs, repeat: int, variants=None) -> dict:
+    """pmbench.latency's report for each config of `cfgs` (its name the key): pmtorch eager
+    (the preset as configured, and "torch_eager_graph": the exported form, packing off) and
+    ONNX Runtime (every ORT_VARIANTS entry, or those named in `variants`), interleaved; the
+    online path's overhead around pmtorch's Forecaster; the frozen block alone."""
+    import tempfile
+    from pathlib import Path
+
+    from pmbench import latency as lt
+
+    from .export import export_onnx, graph_model, onnx_paths
+    from .model import Forecaster
+
+    out = {}
+    for cfg in cfgs:
+        cfg = rp.bench_config(cfg)
+        model = build_model(cfg, seed=0).eval()
+        frames = lt.stream_frames(cfg)
+        tensors = [to_tensors(f) for f in frames]
+        with torch.no_grad():
+            _, memory = model(tensors[0], None)
+            g = graph_model(model)
+            _, gmem = g(tensors[0], None)
+
+        @torch.no_grad()
+        def eager(m=model, mem=memory):
+            m(tensors[1], mem)
+
+        @torch.no_grad()
+        def eager_graph(m=g, mem=gmem):
+            m(tensors[1], mem)
+
+        fns = {"torch_eager": eager, "torch_eager_graph": eager_graph}
+        fused = None
+        with tempfile.TemporaryDirectory(prefix="pm_ort_") as tmp:
+            tmp = Path(tmp)
+            n, m_ = frames[1]["x_key_valid"].shape[1], frames[1]["lane_key_valid"].shape[1]
+            exported = {}
+            for name, (shapes, level, intra, mode, spin, fuse) in ORT_VARIANTS.items():
+                if variants is not None and name not in variants:
+                    continue
+                if shapes not in exported:
+                    exported[shapes] = onnx_paths(tmp / f"{shapes}.onnx")
+                    export_onnx(model, exported[shapes]["step"],
+                                static=(n, m_) if shapes == "static" else None)
+                paths = exported[shapes]
+                if fuse:
+                    fp = {k: tmp / f"fused_{k}.onnx" for k in ("first", "step")}
+                    fused = {k: _fuse(paths[k], cfg, fp[k]) for k in fp}
+                    paths = fp
+                sess = tuple(ort_session(paths[k], level, intra, mode, spin)
+                             for k in ("first", "step"))
+                fns["onnxruntime" + (f"_{name}" if name else "")] = _ort_step(sess, frames)
+            rep = lt.interleaved(fns, repeat)
+        if "onnxruntime" in rep:
+            rep["ort_speedup_p50"] = rep["torch_eager"]["p50_ms"] / rep["onnxruntime"]["p50_ms"]
+        if fused is not None:
+            rep["ort_fused_operators"] = fused
+        rep["online"] = lt.online_overhead(cfg, lambda: Forecaster(model), max(5, repeat // 2))
+        if cfg.llm.enabled:
+            rep["llm_block_ms_p50"] = llm_block_bench(model, cfg, frames[1], max(5, repeat // 2),
+                                                      ["model"])["model"]["ms_p50"]
+        rep["frame_NM"] = [int(n), int(m_)]
+        out[cfg.name] = rep
+    return out
+
+
+def latency_report(cfg, steps: int, threads=None, latency_baseline=None, quick=False) -> dict:
+    """`pmtorch bench --latency`: stream_latency of the config (and --latency-baseline)."""
+    from pmbench.malloc import tune_malloc
+
+    malloc = tune_malloc()
+    threads = set_threads(threads)
+    load0, t_start = os.getloadavg()[0], time.time()
+    cfgs = [cfg] + ([latency_baseline] if latency_baseline is not None else [])
+    lat = stream_latency(cfgs, 3 if quick else max(steps, 20), [""] if quick else None)
+    return {"stream_latency": lat, "framework": f"torch {torch.__version__}",
+            "threads": threads, "malloc": malloc,
+            **rp.latency_metadata(cfg, load0, t_start)}
+
+
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
               loader_batches: int = 20, quick: bool = False, threads: int | None = None,
-              latency_baseline=None) -> dict:
-    """The bench report (see module doc); every timing in one process.
+              latency_baseline=None, latency: bool = False) -> dict:
+    """The bench report (see module doc); every timing in one process. latency: the
+    deployment latency report instead (latency_report).
 
     threads: torch intra-op threads (default: every core of this process's CPU set).
     latency_baseline: a Config (e.g. realmotion) whose batch-1 latency is timed interleaved
@@ -153,6 +296,8 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     """
     from pmbench.malloc import tune_malloc
 
+    if latency:
+        return latency_report(cfg, steps, threads, latency_baseline, quick)
     cfg = rp.bench_config(cfg)
     malloc = tune_malloc()
     threads = set_threads(threads)

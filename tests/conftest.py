@@ -3,7 +3,7 @@
 XLA compile time dominates every JAX test on a 2-core CPU: unless XLA_FLAGS is already set, the
 suite compiles with XLA:CPU's fast-compile options (no fusion emitters, optimisation level 0, no
 expensive LLVM passes; about half the compile time, results within the tests' tolerances). The
-same flags `parity check` uses by default (parity.check.FAST_COMPILE_FLAGS).
+same flags as `parity check --fast-compile` (parity.precision.FAST_COMPILE_FLAGS).
 
 The suite runs in parallel (pytest-xdist, pyproject's addopts `-n auto --dist loadscope`): one
 worker per usable CPU (at most MAX_WORKERS, and one per WORKER_MEMORY_GB of memory), each test
@@ -17,7 +17,7 @@ import os
 
 import pytest
 
-from parity.check import FAST_COMPILE_FLAGS as TEST_XLA_FLAGS  # numpy-only import: JAX not loaded
+from parity.precision import FAST_COMPILE_FLAGS as TEST_XLA_FLAGS  # no JAX, no NumPy
 
 os.environ.setdefault("XLA_FLAGS", TEST_XLA_FLAGS)
 
