@@ -370,6 +370,15 @@ def format_report(m: dict) -> str:
 
 def main_bench(args) -> int:
     """`parity bench`: exit status 0, or 1 when a twin's bench failed (its stderr is printed)."""
+    if getattr(args, "latency", False):
+        from parity.latency import format_latency_table, run_latency
+
+        merged = run_latency(args.config, args.set, args.steps, _twins(args.twins),
+                             args.latency_baseline, args.latency_baseline_set,
+                             getattr(args, "quick", False), args.timeout)
+        print(format_latency_table(merged))
+        rp.write_json_report(merged, args.json)
+        return 1 if merged["errors"] else 0
     merged = run_parity_bench(args.config, args.set, args.batch, args.steps, args.data,
                               args.synthetic, _twins(args.twins), args.llm, args.baseline,
                               getattr(args, "quick", False), args.timeout)

@@ -21,7 +21,8 @@ ENV_VARS = {
                             "pmtorch.device.cpu_threads)"),
     "OMP_NUM_THREADS": ("=N", "pmtorch's intra-op threads when --threads is 0 (default: every "
                               "core of the process's CPU set)"),
-    "XLA_FLAGS": ("", "passed to XLA as usual (parity check sets fast-compile flags when unset)"),
+    "XLA_FLAGS": ("", "passed to XLA as usual (`parity check --fast-compile` sets fast-compile "
+                      "flags when it is unset)"),
     "PMJAX_COMPILE_CACHE": ("=DIR", "the persistent XLA compilation cache folder when "
                                     "--compile-cache is not given (pmjax/compile_cache.py)"),
     "PM_DEBUG": ("=1", "an error prints its Python traceback (as --debug does) instead of the "

@@ -205,8 +205,9 @@ def _ort_step(sessions, frames) -> Callable[[], object]:
 def stream_latency(cfgs, repeat: int, variants=None) -> dict:
     """pmbench.latency's report for each config of `cfgs` (its name the key): pmtorch eager
     (the preset as configured, and "torch_eager_graph": the exported form, packing off) and
-    ONNX Runtime (every ORT_VARIANTS entry, or those named in `variants`), interleaved; the
-    online path's overhead around pmtorch's Forecaster; the frozen block alone."""
+    ONNX Runtime (for the first config every ORT_VARIANTS entry, or those named in
+    `variants`; for the others the chosen options), interleaved; the online path's overhead
+    around pmtorch's Forecaster; the frozen block alone."""
     import tempfile
     from pathlib import Path
 
@@ -216,7 +217,8 @@ def stream_latency(cfgs, repeat: int, variants=None) -> dict:
     from .model import Forecaster
 
     out = {}
-    for cfg in cfgs:
+    for i, cfg in enumerate(cfgs):
+        wanted = variants if i == 0 else [""]     # the options are tried on the first config
         cfg = rp.bench_config(cfg)
         model = build_model(cfg, seed=0).eval()
         frames = lt.stream_frames(cfg)
@@ -241,7 +243,7 @@ def stream_latency(cfgs, repeat: int, variants=None) -> dict:
             n, m_ = frames[1]["x_key_valid"].shape[1], frames[1]["lane_key_valid"].shape[1]
             exported = {}
             for name, (shapes, level, intra, mode, spin, fuse) in ORT_VARIANTS.items():
-                if variants is not None and name not in variants:
+                if wanted is not None and name not in wanted:
                     continue
                 if shapes not in exported:
                     exported[shapes] = onnx_paths(tmp / f"{shapes}.onnx")
@@ -250,7 +252,11 @@ def stream_latency(cfgs, repeat: int, variants=None) -> dict:
                 paths = exported[shapes]
                 if fuse:
                     fp = {k: tmp / f"fused_{k}.onnx" for k in ("first", "step")}
-                    fused = {k: _fuse(paths[k], cfg, fp[k]) for k in fp}
+                    try:
+                        fused = {k: _fuse(paths[k], cfg, fp[k]) for k in fp}
+                    except Exception as e:   # a fusion pass that cannot read the graph
+                        fused = {"error": f"{type(e).__name__}: {e}"[:300]}
+                        continue
                     paths = fp
                 sess = tuple(ort_session(paths[k], level, intra, mode, spin)
                              for k in ("first", "step"))

@@ -479,8 +479,8 @@ def _main(argv) -> int:
     from pmbench.malloc import tune_malloc
 
     tune_malloc()  # freed tensors stay in the heap (pmbench/malloc.py); PM_MALLOC_TUNE=0: off
-    if args.command in ("train", "eval", "predict", "stream"):
-        _passive_openmp()
+    if args.command in ("train", "eval", "predict", "stream") or getattr(args, "latency", False):
+        _passive_openmp()   # bench --latency times the deployment step as `stream` runs it
         from pmtorch.device import set_cpu_threads
 
         args.threads_note = set_cpu_threads(args.threads)  # 0: pmtorch.device.cpu_threads

@@ -1,5 +1,5 @@
-"""Benchmarks (issue 6): report keys of both twins' run_bench, the packed LLM block against the
-padded one, bfloat16 against float32, and the framework-free helpers against hand counts."""
+"""Benchmarks: report keys of both twins' run_bench, the packed LLM block against the padded one,
+bfloat16 against float32, and pmbench's framework-free functions against hand counts."""
 
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ def _check_report(r: dict, compiled: bool):
     assert r["pack_encoders"] is load_config(r["config"]).model.pack_encoders   # what ran
 
 
-# ------------------------------------------------------------------ helpers (framework-free)
+# ------------------------------------------------------------------ pmbench (framework-free)
 def test_llm_flops_matches_hand_count():
     llm = load_config("pangumotion").llm
     # ANCHORS.md: about 70.8 MFLOP per token and frame in the Pangu layer. By hand:
@@ -87,6 +87,29 @@ def test_paired_latency_interleaves_and_takes_per_pair_ratios():
     # medians of each side: clip pairs ran at speeds 1.5^1..1.5^4 (1.5^0 was the warm-up)
     assert abs(out["infer_ms_p50"] - 1e3 * 3.0 * (1.5 ** 2 + 1.5 ** 3) / 2) < 1e-6
     assert abs(out["baseline_infer_ms_p50"] - 1e3 * 2.0 * (1.5 ** 2 + 1.5 ** 3) / 2) < 1e-6
+
+
+def test_interleaved_rotates_the_order_and_reads_percentiles():
+    """pmbench.latency.interleaved on a fake clock: after the warm-up round every round calls
+    each runtime once, starting one further along (a, b, c; b, c, a; c, a, b; ...), and each
+    runtime's p50 / p99 are those of its own calls (nearest rank)."""
+    from pmbench import latency as lt
+
+    now, calls = [0.0], []
+
+    def make(name, costs):
+        def f():
+            now[0] += costs[sum(c == name for c in calls) % len(costs)]
+            calls.append(name)
+        return f
+
+    fns = {"a": make("a", [1.0]), "b": make("b", [2.0, 4.0]), "c": make("c", [3.0])}
+    out = lt.interleaved(fns, repeat=4, warmup=1, clock=lambda: now[0])
+    assert calls == list("abc") + list("abc") + list("bca") + list("cab") + list("abc")
+    assert out["a"] == {"p50_ms": 1e3, "p99_ms": 1e3, "mean_ms": 1e3, "calls": 4}
+    # b's timed calls cost 4, 2, 4, 2 s (the warm-up took the first 2)
+    assert out["b"]["p50_ms"] == 3e3 and out["b"]["p99_ms"] == 4e3 and out["b"]["calls"] == 4
+    assert tm.percentile(list(range(101)), 99) == 99 and tm.percentile([5.0], 99) == 5.0
 
 
 def test_bench_cli_rejects_a_latency_baseline_on_other_scenes(capsys):
@@ -452,7 +475,7 @@ def test_torch_model_need_memory_false_same_heads(pack, layers):
 
 
 # ------------------------------------------------------------------ packed vs padded, jax
-@pytest.mark.slow  # XLA compiles
+@pytest.mark.heavy  # a re-proof: tests/test_pack_tokens.py compares pmjax's packed model
 def test_jax_packed_equals_padded():
     import jax
     import jax.numpy as jnp
@@ -546,8 +569,8 @@ def test_jax_packed_input_gradient_in_every_branch():
             assert np.abs(np.asarray(g))[kv].max() > 0.0, (count, nq)
 
 
-@pytest.mark.slow  # XLA compiles
-@pytest.mark.parametrize("layers", [[0], pytest.param([0, 1], marks=pytest.mark.heavy)])
+@pytest.mark.heavy  # a re-proof of the query subset that test_torch_packed_query_subset
+@pytest.mark.parametrize("layers", [[0], [0, 1]])   # and tests/test_pack_tokens.py cover
 def test_jax_packed_and_padded_query_subset(layers):
     """n_query (pmtorch's query_valid of the agents): the last layer computes the first
     n_query tokens of each scene as queries, packed and padded; equal to the full forward on
@@ -663,7 +686,7 @@ def test_torch_run_bench_tiny():
 
 @pytest.mark.slow  # XLA compiles the train step
 @pytest.mark.skipif(importlib.util.find_spec("pmjax.train") is None,
-                    reason="pmjax.train (the jax helper's train step) is not there yet")
+                    reason="pmjax.train is not installed")
 def test_jax_run_bench_tiny():
     from pmjax.bench import run_bench
 

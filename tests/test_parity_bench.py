@@ -170,3 +170,49 @@ def test_twin_ratios_prefer_the_paired_latency():
     assert argv[argv.index("--latency-baseline") + 1] == "realmotion"
     assert argv[argv.index("--latency-baseline-set") + 1] == "data.radius=100"
     assert "--latency-baseline" not in parb.child_argv("torch", "tiny", [], 2, 1, None, False, "/o")
+
+
+def test_latency_runs_each_twin_with_the_counterpart_and_merges(monkeypatch):
+    """parity bench --latency: one `bench --latency` child per twin, each given the model's
+    counterpart as --latency-baseline; the merged table holds every runtime's p50 / p99 per
+    preset, the ORT speed-up and each twin's online overhead; a failing twin is an error."""
+    from parity import latency
+
+    def rep(runtime, ms):
+        def one(scale):
+            return {runtime: {"p50_ms": ms * scale, "p99_ms": 2 * ms * scale},
+                    "online": {"overhead_fraction": 0.01 * scale}}
+        out = {"stream_latency": {"pangumotion": one(1.0), "realmotion": one(0.5)}}
+        if runtime == "torch_eager":
+            for r in out["stream_latency"].values():
+                r["onnxruntime"] = {"p50_ms": r["torch_eager"]["p50_ms"] / 2, "p99_ms": 1.0}
+                r["ort_speedup_p50"] = 2.0
+        return out
+
+    seen = []
+
+    def fake_run(argv, path, timeout=None):
+        seen.append(argv)
+        twin = "jax" if "pmjax.cli" in argv else "torch"
+        if twin == "jax" and fake_run.fail:
+            raise parb.BenchError("boom")
+        return rep("jax_jit" if twin == "jax" else "torch_eager", 100.0)
+
+    fake_run.fail = False
+    monkeypatch.setattr(latency, "run_twin", fake_run)
+    m = latency.run_latency("pangumotion", steps=7)
+    assert [a[2] for a in seen] == ["pmjax.cli", "pmtorch.cli"]
+    for a in seen:
+        assert "--latency" in a and a[a.index("--latency-baseline") + 1] == "realmotion"
+        assert a[a.index("--steps") + 1] == "7" and a[a.index("--batch") + 1] == "1"
+    t = m["table"]
+    assert set(t) == {"pangumotion", "realmotion"}
+    assert t["pangumotion"]["jax_jit"] == {"p50_ms": 100.0, "p99_ms": 200.0}
+    assert t["realmotion"]["onnxruntime"]["p50_ms"] == 25.0
+    assert m["ort_speedup_p50"] == {"pangumotion": 2.0, "realmotion": 2.0}
+    assert m["online_overhead"]["realmotion"] == {"jax": 0.005, "torch": 0.005}
+    text = latency.format_latency_table(m)
+    assert "onnxruntime" in text and "ORT over eager" in text and not m["errors"]
+    fake_run.fail = True
+    m = latency.run_latency("pangumotion", twins=("jax", "torch"))
+    assert "boom" in m["errors"]["jax"] and set(m["twins"]) == {"torch"}

@@ -75,8 +75,13 @@ def _assert_pass(rows, cfg, train: bool):
             r.name.startswith("step/") for r in rows) > 100
 
 
-@pytest.mark.parametrize("direction", DIRECTIONS)
-@pytest.mark.parametrize("preset", PRESETS)
+# jax2torch converts through the same parity.naming table in reverse (bit-exact round trips:
+# tests/test_parity_presets.py): in CI for tiny, for the other presets a re-proof (heavy).
+CASES = [(p, d) if p == "tiny" or d == "torch2jax" else pytest.param(p, d, marks=pytest.mark.heavy)
+         for p in PRESETS for d in DIRECTIONS]
+
+
+@pytest.mark.parametrize("preset,direction", CASES)
 def test_every_preset_passes(preset, direction):
     """The presets run with the padded frozen block (`llm.pack_tokens=false`), so that the
     full-width presets share tiny's compiled tree: each twin's packed block equals its padded
