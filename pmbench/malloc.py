@@ -28,7 +28,7 @@ import ctypes.util
 import os
 import sys
 
-__all__ = ["tune_malloc", "MALLOC_SETTINGS", "OFF_STATUS"]
+__all__ = ["tune_malloc", "malloc_status", "MALLOC_SETTINGS", "OFF_STATUS"]
 
 OFF_STATUS = "off (PM_MALLOC_TUNE=0)"   # what tune_malloc() returns when the user opted out
 
@@ -53,6 +53,12 @@ def tune_malloc() -> str:
     if _status is None:
         _status = _apply()
     return _status
+
+
+def malloc_status() -> str:
+    """What tune_malloc() applied in this process, or that it was not called (glibc's
+    defaults); changes nothing."""
+    return _status if _status is not None else "default (tune_malloc not called)"
 
 
 def _apply() -> str:

@@ -234,9 +234,9 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     the default threefry; None: JAX's default, as `pmjax train` uses).
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
-    from .host import tune_host
+    from .host import host_status
 
-    host = tune_host()   # the CLI called it first; a library caller gets what is still possible
+    host = host_status()   # what the CLI's tune_host applied (a library caller: the defaults)
     if latency:
         return latency_report(cfg, steps, latency_baseline, quick)
     cfg = rp.bench_config(cfg)

@@ -2,22 +2,21 @@
 
 XLA:CPU allocates a compiled program's whole temporary buffer (1.8 GB for the RealMotion
 train step on the anchor batch, 2.3 GB for PanguMotion) with malloc at every call and frees it
-at the end. glibc maps a block that large and unmaps it on free, so every step faulted about
-435 000 (RealMotion) / 573 000 (PanguMotion) zero-filled pages in again: 1.15-1.4 s of system
-time per step, 15-25 % of the step on the 2-vCPU machine (docs/PERFORMANCE.md, item 12).
+at the end. glibc maps a block that large and unmaps it on free, so without these settings every
+step faults its pages in again, zero-filled (docs/PERFORMANCE.md, "Host settings").
 
-`tune_host()` does two things, before the first JAX computation:
-1. `pmcore.malloc.tune_malloc()`: blocks of any size come from the heap, which is never
+`tune_host()` changes two process-wide things, and only the `pmjax` CLI calls it (first, before
+any JAX computation; `pmjax --help` states it under PM_MALLOC_TUNE, and `PM_MALLOC_TUNE=0`
+turns both off). Library code (`pmjax.bench.run_bench`, `parity check`, the tests) never calls
+it: a program that imports pmjax keeps JAX's and glibc's defaults unless it calls it itself.
+1. `pmbench.malloc.tune_malloc()`: blocks of any size come from the heap, which is never
    trimmed, so a freed buffer stays mapped and the next call reuses its pages;
-2. turns off JAX's CPU async dispatch (`jax_cpu_enable_async_dispatch`): a program then runs on
-   the calling thread, whose allocations use glibc's main arena (the others still map blocks
-   of more than 64 MB). The caller blocks until the step is done; the training loops read
-   each step's loss anyway, and BatchLoader prefetches on its own thread. Programs over
-   several devices (data parallel) are dispatched as before.
-
-The dispatch setting only takes effect if no JAX backend has been initialised yet, so the
-CLIs call this first; a library user calls it before touching JAX arrays. `PM_MALLOC_TUNE=0`
-turns both off; where malloc cannot be tuned (not Linux / glibc) dispatch stays on too.
+2. JAX's CPU async dispatch off (`jax_cpu_enable_async_dispatch`): a program runs on the
+   calling thread, whose allocations use glibc's main arena (the other arenas still map blocks
+   of more than 64 MB). The caller blocks until the step is done; the training loops read each
+   step's loss anyway, and BatchLoader prefetches on its own thread. Programs over several
+   devices are dispatched as before. It takes effect only before a JAX backend exists.
+`host_status()` says what is in effect without changing anything (the bench report's keys).
 Accelerator programs are unaffected (their buffers live on the device).
 """
 
@@ -27,7 +26,7 @@ import jax
 
 from pmbench.cpu import warn_bf16
 
-__all__ = ["tune_host", "emulated_bf16_warning"]
+__all__ = ["tune_host", "host_status", "emulated_bf16_warning"]
 
 _status: dict | None = None
 
@@ -44,8 +43,8 @@ def emulated_bf16_warning(platform: str, info: dict | None = None) -> str | None
 
 def tune_host() -> dict:
     """Applies the settings once per process; returns {"malloc": ..., "cpu_async_dispatch": ...}
-    (what pmcore.malloc reported; "off (tuned)", "on (PM_MALLOC_TUNE=0)", "on (malloc tuning
-    skipped)" where pmcore.malloc could not tune (not Linux / glibc: then sync dispatch would
+    (what pmbench.malloc reported; "off (tuned)", "on (PM_MALLOC_TUNE=0)", "on (malloc tuning
+    skipped)" where pmbench.malloc could not tune (not Linux / glibc: then sync dispatch would
     only cost overlap) or "on (a JAX backend was initialised before tune_host)")."""
     global _status
     if _status is None:
@@ -62,6 +61,14 @@ def tune_host() -> dict:
             jax.config.update("jax_cpu_enable_async_dispatch", False)
             dispatch = "off (tuned)"
         _status = {"malloc": malloc, "cpu_async_dispatch": dispatch}
+    return dict(_status)
+
+
+def host_status() -> dict:
+    """{"malloc", "cpu_async_dispatch"}: what tune_host applied in this process, or that it was
+    not called (JAX's and glibc's defaults)."""
+    if _status is None:
+        return {"malloc": "default (tune_host not called)", "cpu_async_dispatch": "on (default)"}
     return dict(_status)
 
 

@@ -277,9 +277,9 @@ def stream_latency(cfgs, repeat: int, variants=None) -> dict:
 
 def latency_report(cfg, steps: int, threads=None, latency_baseline=None, quick=False) -> dict:
     """`pmtorch bench --latency`: stream_latency of the config (and --latency-baseline)."""
-    from pmbench.malloc import tune_malloc
+    from pmbench.malloc import malloc_status
 
-    malloc = tune_malloc()
+    malloc = malloc_status()   # the CLI's tune_malloc (a library caller: glibc's defaults)
     threads = set_threads(threads)
     load0, t_start = os.getloadavg()[0], time.time()
     cfgs = [cfg] + ([latency_baseline] if latency_baseline is not None else [])
@@ -300,12 +300,12 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     with the model's (report key "paired_latency").
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
     """
-    from pmbench.malloc import tune_malloc
+    from pmbench.malloc import malloc_status
 
     if latency:
         return latency_report(cfg, steps, threads, latency_baseline, quick)
     cfg = rp.bench_config(cfg)
-    malloc = tune_malloc()
+    malloc = malloc_status()   # the CLI's tune_malloc (a library caller: glibc's defaults)
     threads = set_threads(threads)
     load0 = os.getloadavg()[0]
     t_start = time.time()

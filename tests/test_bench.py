@@ -691,7 +691,10 @@ def test_jax_run_bench_tiny():
     from pmjax.bench import run_bench
 
     # rbg dropout keys: the train step compiles ~3x faster than with threefry (same shapes)
+    from pmjax.host import host_status
+
     base = load_config("tiny", list(SMALL) + ["llm.kind=none"])
+    before = host_status()
     r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True, prng_impl="rbg",
                   latency_baseline=base)
     _check_report(r, compiled=True)
@@ -699,6 +702,7 @@ def test_jax_run_bench_tiny():
     assert p["config"] == "tiny" and p["pairs"] == 1
     assert all(p[k] > 0 for k in ("infer_ms_p50", "baseline_infer_ms_p50", "latency_ratio_p50",
                                   "stream_latency_ratio_p50"))
-    # in-process after other tests: JAX is initialised, so only the malloc part can apply
-    assert r["cpu_async_dispatch"].startswith(("off (tuned)", "on (")), r["cpu_async_dispatch"]
-    assert r["malloc"].startswith(("tuned", "off", "skipped", "partial")), r["malloc"]
+    # a library call leaves the process as it was (only the pmjax CLI tunes the host)
+    from pmjax.host import host_status
+
+    assert before == host_status() and r["cpu_async_dispatch"] == before["cpu_async_dispatch"]
