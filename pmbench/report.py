@@ -45,11 +45,10 @@ def paired_against(model, base_cfg: Config, arrays: dict, repeat: int, build_mod
     return {"config": base_cfg.name, **out}
 
 
-def uses_fast_llm(model, cfg: Config) -> bool:
-    """Whether a twin model's LLMStack runs its packing.fast_llm (llm.pack_tokens; each twin's
-    llm.py routes it and says so by `handles_pack_tokens`)."""
-    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and
-                getattr(model.llm, "handles_pack_tokens", False))
+def uses_fast_llm(cfg: Config) -> bool:
+    """Whether a twin model built from `cfg` runs its frozen block packed (the fast LLM path:
+    llm.pack_tokens under model.fast), so that the bench times that path."""
+    return bool(cfg.llm.enabled and cfg.llm.pack_tokens and getattr(cfg.model, "fast", True))
 
 
 def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,

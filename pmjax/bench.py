@@ -245,7 +245,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     batch_np, dataset, source = bb.select_batch(cfg, batch, data, synthetic)
     arrays = model_arrays(batch_np)
     model = build_model(cfg, seed=0)
-    if rp.uses_fast_llm(model, cfg) and cfg.llm.compute_dtype == "bfloat16":
+    if rp.uses_fast_llm(cfg) and cfg.llm.compute_dtype == "bfloat16":
         store_frozen(model.llm, jnp.bfloat16)
     repeat = max(1, steps)
     train = _train(model, cfg, batch_np, repeat, prng_impl)

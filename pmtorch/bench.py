@@ -312,7 +312,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     arrays_batch, dataset, source = bb.select_batch(cfg, batch, data, synthetic)
     arrays = model_arrays(arrays_batch)
     model = build_model(cfg, seed=0)
-    fast = rp.uses_fast_llm(model, cfg)
+    fast = rp.uses_fast_llm(cfg)
     runner = wrap_model(model, DistInfo())
     opt = make_optimizer(model, cfg.train)
     repeat = max(1, steps)
