@@ -5,7 +5,7 @@ Why it matters: the frozen LLM block is nearly all matrix products, so the machi
 kernels set the speed. bfloat16 is fast only where the CPU computes it natively (AVX-512 BF16 or
 AMX: Intel Cooper Lake / Sapphire Rapids and later, AMD Zen 4 and later); elsewhere torch
 emulates it and XLA converts it, and the bfloat16 block runs slower than in float32. Measured on
-an AMD EPYC Zen 3 with AVX2 only (seventh session), the Pangu layer on one batch-1 frame (88
+an AMD EPYC Zen 3 with AVX2 only, the Pangu layer on one batch-1 frame (88
 tokens): pmtorch 329 ms in bfloat16 against 53 ms in float32, pmjax 119 against 46 ms;
 torch.mm in bfloat16 ran at 1.3 GFLOP/s against 170 in float32.
 The upstream anchors of ../shared/data/upstream/ANCHORS.md were measured on a Sapphire-Rapids

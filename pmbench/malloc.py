@@ -1,20 +1,19 @@
 """glibc malloc settings for CPU training: freed memory stays in the process.
 
-An eager torch train step allocates and frees hundreds of MB of short-lived tensors (a
-PanguMotion step on the anchor batch: 52 M dropout-mask entries alone), and an XLA:CPU
-program allocates its whole temporary buffer (1.8 GB for the pmjax RealMotion train step on
-the anchor batch, 2.3 GB for PanguMotion) at every call and frees it at the end. glibc's
-defaults give such memory back to the kernel (blocks of 128 KB to 32 MB and more are mmap'ed
-and unmapped on free, the heap top is trimmed), so the next step faults the same pages in
-again, zero-filled: about 6 s of system time over a short pmtorch bench (docs/PERFORMANCE.md,
-item 9), 435 000 page faults and 1.15 s of system time per pmjax RealMotion step (item 12).
+An eager torch train step allocates and frees hundreds of MB of short-lived tensors, and an
+XLA:CPU program allocates its whole temporary buffer (1.8 GB for the pmjax RealMotion train
+step on the anchor batch, 2.3 GB for PanguMotion) at every call and frees it at the end.
+glibc's defaults give such memory back to the kernel (blocks of 128 KB to 32 MB and more are
+mmap'ed and unmapped on free, the heap top is trimmed), so the next step faults the same pages
+in again, zero-filled (docs/PERFORMANCE.md, "Host settings", for what it costs).
 
 `tune_malloc()` sets, through `mallopt`: no mmap'ed blocks in the main arena (M_MMAP_MAX 0:
 every block comes from the heap, whatever its size), no trimming of the heap top
 (M_TRIM_THRESHOLD -1) and heap growth in 256 MB steps, so that freed memory is reused by the
 next step. Peak RSS is unchanged (the memory is reused, not added); the process keeps it
-until it exits. Process-wide and idempotent; the CLIs of both twins (`train / eval / predict
-/ bench`) call it first. `PM_MALLOC_TUNE=0` turns it off.
+until it exits. Process-wide and idempotent; only the CLIs call it (`pmtorch` first thing,
+`pmjax` through `pmjax.host.tune_host()`), and their `--help` says so under PM_MALLOC_TUNE;
+`PM_MALLOC_TUNE=0` turns it off. `malloc_status()` reports without changing anything.
 
 glibc's other arenas (those of threads other than the first) still map blocks of more than
 64 MB and unmap them on free; XLA runs a program on a worker thread unless CPU async dispatch

@@ -1,9 +1,9 @@
-"""pmcore.cpu (which CPU the figures come from, native bfloat16), the budgeted matmul size of
+"""pmbench.cpu (which CPU the figures come from, native bfloat16), the budgeted matmul size of
 the benches, pmtorch's warning for emulated bfloat16 and parity bench's CPU notes.
 
 The CPU descriptions are /proc/cpuinfo entries written here (flags lists shortened to what
 matters), one per kind of machine this project has run on or may: the anchors' Sapphire Rapids
-(AVX-512, AVX-512 BF16, AMX), the AMD EPYC Zen 3 of the seventh session (AVX2 only) and a
+(AVX-512, AVX-512 BF16, AMX), an AMD EPYC Zen 3 (AVX2 only) and a
 Zen 4 (AVX-512 BF16, no AMX)."""
 
 from __future__ import annotations
