@@ -47,7 +47,10 @@ def run_latency(config: str, sets=(), steps: int = 20, twins=("jax", "torch"),
                                                           "p99_ms": v["p99_ms"]}
             if "ort_speedup_p50" in r:
                 speed[preset] = r["ort_speedup_p50"]
-            online.setdefault(preset, {})[twin] = r["online"]["overhead_fraction"]
+            if "online" in r:
+                online.setdefault(preset, {})[twin] = r["online"]["overhead_fraction"]
+            if "error" in r:
+                merged["errors"][f"{twin}/{preset}"] = r["error"]
     merged.update(table=table, ort_speedup_p50=speed, online_overhead=online)
     return merged
 

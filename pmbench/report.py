@@ -21,7 +21,7 @@ from .cpu import cpu_info
 from .timing import paired_latency
 
 __all__ = ["BENCH_KEYS", "bench_config", "paired_against", "uses_fast_llm", "run_metadata",
-           "latency_metadata", "format_latency", "bench_cli", "write_json_report"]
+           "latency_metadata", "each_config", "format_latency", "bench_cli", "write_json_report"]
 
 # Every key a bench report holds (pmjax and pmtorch alike).
 BENCH_KEYS = ("train_samples_per_s", "infer_ms_p50", "stream_step_ms_p50", "compile_s",
@@ -78,6 +78,18 @@ def latency_metadata(cfg: Config, load_start: float, t_start: float) -> dict:
             "wall_s": time.time() - t_start, "cpu": cpu_info()}
 
 
+def each_config(cfgs, run) -> dict:
+    """{config name: report} of `run(cfg, first)` for each config, merged; a config whose run
+    raises gets {"error": "..."} and the others' figures are kept."""
+    out = {}
+    for i, c in enumerate(cfgs):
+        try:
+            out.update(run(c, i == 0))
+        except Exception as e:   # noqa: BLE001 (a bench reports what failed and goes on)
+            out[c.name] = {"error": f"{type(e).__name__}: {e}"[:500]}
+    return out
+
+
 def format_latency(report: dict) -> list[str]:
     """One line per preset and runtime of a `--latency` report (p50, p99 ms)."""
     lines = []
@@ -89,7 +101,11 @@ def format_latency(report: dict) -> list[str]:
         if "ort_speedup_p50" in rep:
             lines.append(f"{preset:14s} {'ORT speed-up over eager (p50)':30s} "
                          f"{rep['ort_speedup_p50']:.3g}x")
-        o = rep["online"]
+        if "error" in rep:
+            lines.append(f"{preset:14s} error: {rep['error']}")
+        o = rep.get("online")
+        if o is None:
+            continue
         lines.append(f"{preset:14s} {'online overhead':30s} build {o['build_ms_p50']:.2f} ms, "
                      f"forecast {o['forecast_ms_p50']:.2f} ms around a {o['model_ms_p50']:.2f} "
                      f"ms model step: {100 * o['overhead_fraction']:.1f} %")

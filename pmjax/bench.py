@@ -217,7 +217,8 @@ def latency_report(cfg, steps: int, latency_baseline=None, quick=False) -> dict:
     """`pmjax bench --latency`: stream_latency of the config (and --latency-baseline)."""
     load0, t_start = os.getloadavg()[0], time.time()
     cfgs = [cfg] + ([latency_baseline] if latency_baseline is not None else [])
-    return {"stream_latency": stream_latency(cfgs, 3 if quick else max(steps, 20)),
+    lat = rp.each_config(cfgs, lambda c, first: stream_latency([c], 3 if quick else max(steps, 20)))
+    return {"stream_latency": lat,
             "framework": f"jax {jax.__version__}", "devices": [str(d) for d in jax.devices()],
             **rp.latency_metadata(cfg, load0, t_start)}
 

@@ -195,10 +195,14 @@ def _ort_step(sessions, frames) -> Callable[[], object]:
     from .model import INPUT_FIELDS
 
     first, step = sessions
+
+    def inputs(sess, feed):  # a graph without an input its outputs do not read (pruned)
+        return {i.name: feed[i.name] for i in sess.get_inputs()}
+
     res = dict(zip([o.name for o in first.get_outputs()],
-                   first.run(None, {k: frames[0][k] for k in INPUT_FIELDS})))
-    feed = {k: frames[1][k] for k in INPUT_FIELDS} | {f"mem_{k}": res[f"new_{k}"]
-                                                     for k in MEMORY_KEYS}
+                   first.run(None, inputs(first, frames[0]))))
+    feed = inputs(step, {k: frames[1][k] for k in INPUT_FIELDS} |
+                  {f"mem_{k}": res[f"new_{k}"] for k in MEMORY_KEYS})
     return lambda: step.run(None, feed)
 
 
@@ -283,7 +287,8 @@ def latency_report(cfg, steps: int, threads=None, latency_baseline=None, quick=F
     threads = set_threads(threads)
     load0, t_start = os.getloadavg()[0], time.time()
     cfgs = [cfg] + ([latency_baseline] if latency_baseline is not None else [])
-    lat = stream_latency(cfgs, 3 if quick else max(steps, 20), [""] if quick else None)
+    lat = rp.each_config(cfgs, lambda c, first: stream_latency(
+        [c], 3 if quick else max(steps, 20), None if first and not quick else [""]))
     return {"stream_latency": lat, "framework": f"torch {torch.__version__}",
             "threads": threads, "malloc": malloc,
             **rp.latency_metadata(cfg, load0, t_start)}

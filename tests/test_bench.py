@@ -112,6 +112,23 @@ def test_interleaved_rotates_the_order_and_reads_percentiles():
     assert tm.percentile(list(range(101)), 99) == 99 and tm.percentile([5.0], 99) == 5.0
 
 
+def test_each_config_keeps_the_others_when_one_fails():
+    tiny, demo = load_config("tiny"), load_config("demo")
+
+    def run(c, first):
+        if c.name == "demo":
+            raise ValueError("no such graph")
+        return {c.name: {"first": first}}
+
+    out = rp.each_config([tiny, demo], run)
+    assert out == {"tiny": {"first": True}, "demo": {"error": "ValueError: no such graph"}}
+    lines = rp.format_latency({"stream_latency": {"demo": out["demo"], "tiny": {
+        "jax_jit": {"p50_ms": 1.0, "p99_ms": 2.0}, "online": {
+            "build_ms_p50": 0.1, "forecast_ms_p50": 1.2, "model_ms_p50": 1.0,
+            "overhead_fraction": 0.3}}}})
+    assert "error: ValueError" in lines[0] and "p99     2.00" in lines[1] and "30.0 %" in lines[2]
+
+
 def test_bench_cli_rejects_a_latency_baseline_on_other_scenes(capsys):
     import argparse
 
