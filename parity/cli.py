@@ -32,8 +32,8 @@ def _layers(text: str) -> list[int]:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="parity", description=__doc__.split("\n")[0],
-                                 epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK",
-                                                         "PM_PACK_BUCKETS", "XLA_FLAGS",
+                                 epilog=environment_help("PM_PREPACK", "PM_PACK_BUCKETS",
+                                                         "XLA_FLAGS",
                                                          "PM_DEBUG"),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     from pmcore.errors import add_debug_flag

@@ -11,9 +11,10 @@ in again, zero-filled (docs/PERFORMANCE.md, "Host settings", for what it costs).
 every block comes from the heap, whatever its size), no trimming of the heap top
 (M_TRIM_THRESHOLD -1) and heap growth in 256 MB steps, so that freed memory is reused by the
 next step. Peak RSS is unchanged (the memory is reused, not added); the process keeps it
-until it exits. Process-wide and idempotent; only the CLIs call it (`pmtorch` first thing,
-`pmjax` through `pmjax.host.tune_host()`), and their `--help` says so under PM_MALLOC_TUNE;
-`PM_MALLOC_TUNE=0` turns it off. `malloc_status()` reports without changing anything.
+until it exits. Process-wide and idempotent; only the `pmjax` CLI calls it, through
+`pmjax.host.tune_host()`, and `pmjax --help` says so under PM_MALLOC_TUNE (`=0` turns it
+off). pmtorch does not: its eager steps gained less than 5 % from it (docs/PERFORMANCE.md).
+`malloc_status()` reports without changing anything.
 
 glibc's other arenas (those of threads other than the first) still map blocks of more than
 64 MB and unmap them on free; XLA runs a program on a worker thread unless CPU async dispatch

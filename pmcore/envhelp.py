@@ -5,9 +5,10 @@ from __future__ import annotations
 __all__ = ["ENV_VARS", "environment_help"]
 
 ENV_VARS = {
-    "PM_MALLOC_TUNE": ("=0", "leave glibc's malloc (and pmjax's CPU dispatch) alone; default: "
-                              "freed memory stays in the process and pmjax runs CPU programs on "
-                              "the calling thread (pmcore/malloc.py, pmjax/host.py)"),
+    "PM_MALLOC_TUNE": ("=0", "pmjax: leave glibc's malloc and JAX's CPU dispatch alone; default: "
+                              "the CLI keeps freed memory in the process and runs CPU programs "
+                              "on the calling thread, so XLA's per-step buffer is not faulted "
+                              "in again (pmjax/host.py)"),
     "PM_PREPACK": ("=0", "do not keep pmtorch's frozen matrices pre-packed for oneDNN on CPU "
                           "(bfloat16 always, float32 for few-row products; pmtorch/packing.py)"),
     "PM_PACK_BUCKETS": ("=1", "pmtorch pads its packed rows (the frozen block's tokens, the "

@@ -283,7 +283,7 @@ def latency_report(cfg, steps: int, threads=None, latency_baseline=None, quick=F
     """`pmtorch bench --latency`: stream_latency of the config (and --latency-baseline)."""
     from pmbench.malloc import malloc_status
 
-    malloc = malloc_status()   # the CLI's tune_malloc (a library caller: glibc's defaults)
+    malloc = malloc_status()   # glibc's defaults unless the caller tuned it
     threads = set_threads(threads)
     load0, t_start = os.getloadavg()[0], time.time()
     cfgs = [cfg] + ([latency_baseline] if latency_baseline is not None else [])
@@ -310,7 +310,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     if latency:
         return latency_report(cfg, steps, threads, latency_baseline, quick)
     cfg = rp.bench_config(cfg)
-    malloc = malloc_status()   # the CLI's tune_malloc (a library caller: glibc's defaults)
+    malloc = malloc_status()   # glibc's defaults unless the caller tuned it
     threads = set_threads(threads)
     load0 = os.getloadavg()[0]
     t_start = time.time()

@@ -380,7 +380,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     (pmcore.replay imports av2 and through it torch: `--help` and the other commands stay
     fast)."""
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
-                                epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS",
+                                epilog=environment_help("PM_PREPACK", "PM_PACK_BUCKETS",
                                                         "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
                                                         "TORCH_DEVICE_BACKEND_AUTOLOAD",
                                                         "PM_DEBUG"),
@@ -476,9 +476,6 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = build_parser(argv).parse_args(argv)
-    from pmbench.malloc import tune_malloc
-
-    tune_malloc()  # freed tensors stay in the heap (pmbench/malloc.py); PM_MALLOC_TUNE=0: off
     if args.command in ("train", "eval", "predict", "stream") or getattr(args, "latency", False):
         _passive_openmp()   # bench --latency times the deployment step as `stream` runs it
         from pmtorch.device import set_cpu_threads
