@@ -32,7 +32,7 @@ def add_bench_arguments(parser) -> None:
     parser.add_argument("--latency", action="store_true",
                         help="deployment latency only: the batch-1 stream step of --config "
                              "(and --latency-baseline) p50 / p99 on every runtime of the twin "
-                             "(pmtorch: eager and ONNX Runtime with the session options tried; "
+                             "(pmtorch: eager and ONNX Runtime with the SessionOptions tried; "
                              "pmjax: jit), interleaved, and the online builder + Forecaster "
                              "overhead (pmbench/latency.py)")
     # tests: the twins' quick mode (only the model's LLM path, a 512^3 matmul, 2 loader batches)

@@ -10,7 +10,7 @@ first), so that all see the same phases of a noisy machine.
 
 Report keys (`LATENCY_KEYS`), per preset under "stream_latency"[preset]:
     <runtime>: {"p50_ms", "p99_ms", "mean_ms", "calls"}; runtime torch_eager, onnxruntime
-        (the chosen session options), onnxruntime_<variant> (the options tried, see
+        (the chosen SessionOptions), onnxruntime_<variant> (the options tried, see
         pmtorch.bench.ORT_VARIANTS), jax_jit;
     ort_speedup_p50: torch_eager p50 / onnxruntime p50 (pmtorch; goal GOAL_ORT_OVER_EAGER for
         pangumotion);

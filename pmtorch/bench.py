@@ -143,7 +143,7 @@ def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
     return rp.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
 
 
-# ONNX Runtime session options tried by `stream_latency` (name: (export shapes, graph
+# ONNX Runtime SessionOptions tried by `stream_latency` (name: (export shapes, graph
 # optimization level, intra-op threads (0: every core), execution mode, allow spinning,
 # onnxruntime.transformers fusions)); "" is the chosen one, reported as "onnxruntime".
 ORT_VARIANTS = {
