@@ -7,13 +7,8 @@ __all__ = ["ENV_VARS", "environment_help"]
 ENV_VARS = {
     "PM_MALLOC_TUNE": ("=0", "pmjax: leave glibc's malloc and JAX's CPU dispatch alone; default: "
                               "the CLI keeps freed memory in the process and runs CPU programs "
-                              "on the calling thread, so XLA's per-step buffer is not faulted "
+                              "on the calling thread, so XLA's buffer of each step is not faulted "
                               "in again (pmjax/host.py)"),
-    "PM_PREPACK": ("=0", "do not keep pmtorch's frozen matrices pre-packed for oneDNN on CPU "
-                          "(bfloat16 always, float32 for few-row products; pmtorch/packing.py)"),
-    "PM_PACK_BUCKETS": ("=1", "pmtorch pads its packed rows (the frozen block's tokens, the "
-                               "encoders' valid rows) to pmcore.batching.pack_sizes, as it does by "
-                               "default on an Ascend NPU (=0 turns that off)"),
     "TORCH_DEVICE_BACKEND_AUTOLOAD": ("", "set to 0 by `import pmtorch` when torch-npu is "
                                           "installed, so that `import torch` works without "
                                           "Huawei's CANN"),
