@@ -66,7 +66,7 @@ def _bench(args) -> int:
     if args.what == "loader":
         from pmbench.loader import run_loader_bench
         return run_loader_bench(args)
-    from pmcore.preprocess_bench import bench_preprocess, format_bench
+    from pmbench.preprocess import bench_preprocess, format_bench
 
     res = bench_preprocess(args.raw, synthetic=args.synthetic, repeats=args.repeats,
                            cfg=_data_config(args.config, []))

@@ -368,7 +368,7 @@ def _static_shape(text: str) -> tuple[int, int]:
 
 
 def _bench(args) -> int:
-    from pmcore.bench import bench_cli
+    from pmbench.report import bench_cli
     from pmtorch.bench import run_bench
 
     return bench_cli(args, run_bench)
@@ -382,7 +382,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
     (pmcore.replay imports av2 and through it torch: `--help` and the other commands stay
     fast)."""
     p = argparse.ArgumentParser(prog="pmtorch", description=__doc__.split("\n")[0],
-                                epilog=environment_help("PM_MALLOC_TUNE",
+                                epilog=environment_help(
                                                         "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
                                                         "TORCH_DEVICE_BACKEND_AUTOLOAD",
                                                         "PM_DEBUG"),
@@ -425,7 +425,7 @@ def build_parser(argv=None) -> argparse.ArgumentParser:
                        help="pmtorch checkpoint (default: best, else last, in --out/checkpoints)")
         s.add_argument("--split", default=split)
     common(sub.add_parser("info", help="parameter counts per top-level module"), data=False)
-    from pmcore.bench_args import add_bench_arguments
+    from pmbench.args import add_bench_arguments
 
     b = sub.add_parser("bench", help="throughput, latency, LLM block rate")
     add_bench_arguments(b)
@@ -478,11 +478,8 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = build_parser(argv).parse_args(argv)
-    from pmcore.malloc import tune_malloc
-
-    tune_malloc()  # freed tensors stay in the heap (pmcore/malloc.py); PM_MALLOC_TUNE=0: off
-    if args.command in ("train", "eval", "predict", "stream"):
-        _passive_openmp()
+    if args.command in ("train", "eval", "predict", "stream") or getattr(args, "latency", False):
+        _passive_openmp()   # bench --latency times the deployment step as `stream` runs it
         from pmtorch.device import set_cpu_threads
 
         args.threads_note = set_cpu_threads(args.threads)  # 0: pmtorch.device.cpu_threads

@@ -146,7 +146,7 @@ def test_torch_fast_llm_equals_llm_stack(n_query):
     it) as close to float32 as the reference is."""
     import torch
 
-    from pmcore import bench as pb
+    from pmbench import batches as pb
     from pmcore.llm_weights import random_llm_weights
     from pmtorch.device import llm_autocast
     from pmtorch.fast import fast_llm

@@ -1,7 +1,7 @@
 """`parity bench` (issue 6): both twins' benches as child processes, merged side by side.
 
 The end-to-end test runs `parity bench` once on a narrow tiny model in quick mode and checks
-the merged report: every pmcore.bench.BENCH_KEYS key present and positive for both twins, and
+the merged report: every pmbench.report.BENCH_KEYS key present and positive for both twins, and
 every ratio recomputed by hand from the two child reports (no timing assertions)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 
 from parity import bench as parb
 from parity.cli import main
-from pmcore import bench as pb
+from pmbench import report as rp
 from pmcore.config import load_config
 
 # One sub-scene, one agent level, one block per stage: the jax child's XLA compiles stay short.
@@ -46,7 +46,7 @@ def merged(tmp_path_factory):
 def test_parity_bench_both_twins(merged):
     assert list(merged["twins"]) == ["jax", "torch"] and merged["errors"] == {}
     for twin, r in merged["twins"].items():
-        for k in pb.BENCH_KEYS:
+        for k in rp.BENCH_KEYS:
             assert k in r, (twin, k)
             if k == "compile_s" and twin == "torch":
                 assert r[k] == 0.0            # eager: nothing compiled
@@ -57,7 +57,7 @@ def test_parity_bench_both_twins(merged):
     j, t = merged["twins"]["jax"], merged["twins"]["torch"]
     assert j["shape_GBNM"] == t["shape_GBNM"]
     assert j["tokens_padded_fraction"] == t["tokens_padded_fraction"]
-    for k in pb.BENCH_KEYS:
+    for k in rp.BENCH_KEYS:
         want = None if k == "compile_s" else j[k] / t[k]   # torch compile_s is 0
         assert merged["ratios"][k] == want, k
     # each twin's train ratio divides by the mean of the torch matmul probes around its run
@@ -100,7 +100,7 @@ def test_torch_matmul_probe_reads_a_rate():
 
 
 def _report(**kw):
-    r = {k: 1.0 for k in pb.BENCH_KEYS}
+    r = {k: 1.0 for k in rp.BENCH_KEYS}
     r.update(compute_dtype="float32", matmul_bf16_gflops_per_s=400.0, **kw)
     return r
 
@@ -147,7 +147,7 @@ def test_format_report_lists_every_key():
          "twins": {"jax": _report(), "torch": _report(compile_s=0.0)}}
     m["goals"] = {t: parb.twin_ratios(t, r, 200.0) for t, r in m["twins"].items()}
     text = parb.format_report(m)
-    for k in pb.BENCH_KEYS + ("train_over_upstream", "llm_over_matmul_dtype", "jax/torch"):
+    for k in rp.BENCH_KEYS + ("train_over_upstream", "llm_over_matmul_dtype", "jax/torch"):
         assert k in text, k
 
 
@@ -170,3 +170,49 @@ def test_twin_ratios_prefer_the_paired_latency():
     assert argv[argv.index("--latency-baseline") + 1] == "realmotion"
     assert argv[argv.index("--latency-baseline-set") + 1] == "data.radius=100"
     assert "--latency-baseline" not in parb.child_argv("torch", "tiny", [], 2, 1, None, False, "/o")
+
+
+def test_latency_runs_each_twin_with_the_counterpart_and_merges(monkeypatch):
+    """parity bench --latency: one `bench --latency` child per twin, each given the model's
+    counterpart as --latency-baseline; the merged table holds every runtime's p50 / p99 per
+    preset, the ORT speed-up and each twin's online overhead; a failing twin is an error."""
+    from parity import latency
+
+    def rep(runtime, ms):
+        def one(scale):
+            return {runtime: {"p50_ms": ms * scale, "p99_ms": 2 * ms * scale},
+                    "online": {"overhead_fraction": 0.01 * scale}}
+        out = {"stream_latency": {"pangumotion": one(1.0), "realmotion": one(0.5)}}
+        if runtime == "torch_eager":
+            for r in out["stream_latency"].values():
+                r["onnxruntime"] = {"p50_ms": r["torch_eager"]["p50_ms"] / 2, "p99_ms": 1.0}
+                r["ort_speedup_p50"] = 2.0
+        return out
+
+    seen = []
+
+    def fake_run(argv, path, timeout=None):
+        seen.append(argv)
+        twin = "jax" if "pmjax.cli" in argv else "torch"
+        if twin == "jax" and fake_run.fail:
+            raise parb.BenchError("boom")
+        return rep("jax_jit" if twin == "jax" else "torch_eager", 100.0)
+
+    fake_run.fail = False
+    monkeypatch.setattr(latency, "run_twin", fake_run)
+    m = latency.run_latency("pangumotion", steps=7)
+    assert [a[2] for a in seen] == ["pmjax.cli", "pmtorch.cli"]
+    for a in seen:
+        assert "--latency" in a and a[a.index("--latency-baseline") + 1] == "realmotion"
+        assert a[a.index("--steps") + 1] == "7" and a[a.index("--batch") + 1] == "1"
+    t = m["table"]
+    assert set(t) == {"pangumotion", "realmotion"}
+    assert t["pangumotion"]["jax_jit"] == {"p50_ms": 100.0, "p99_ms": 200.0}
+    assert t["realmotion"]["onnxruntime"]["p50_ms"] == 25.0
+    assert m["ort_speedup_p50"] == {"pangumotion": 2.0, "realmotion": 2.0}
+    assert m["online_overhead"]["realmotion"] == {"jax": 0.005, "torch": 0.005}
+    text = latency.format_latency_table(m)
+    assert "onnxruntime" in text and "ORT over eager" in text and not m["errors"]
+    fake_run.fail = True
+    m = latency.run_latency("pangumotion", twins=("jax", "torch"))
+    assert "boom" in m["errors"]["jax"] and set(m["twins"]) == {"torch"}
