@@ -5,9 +5,10 @@ from __future__ import annotations
 __all__ = ["ENV_VARS", "environment_help"]
 
 ENV_VARS = {
-    "PM_MALLOC_TUNE": ("=0", "leave glibc's malloc (and pmjax's CPU dispatch) alone; default: "
-                              "freed memory stays in the process and pmjax runs CPU programs on "
-                              "the calling thread (pmcore/malloc.py, pmjax/host.py)"),
+    "PM_MALLOC_TUNE": ("=0", "pmjax: leave glibc's malloc and JAX's CPU dispatch alone; default: "
+                              "the CLI keeps freed memory in the process and runs CPU programs "
+                              "on the calling thread, so XLA's buffer of each step is not faulted "
+                              "in again (pmjax/host.py)"),
     "TORCH_DEVICE_BACKEND_AUTOLOAD": ("", "set to 0 by `import pmtorch` when torch-npu is "
                                           "installed, so that `import torch` works without "
                                           "Huawei's CANN"),
@@ -16,7 +17,8 @@ ENV_VARS = {
                             "pmtorch.device.cpu_threads)"),
     "OMP_NUM_THREADS": ("=N", "pmtorch's intra-op threads when --threads is 0 (default: every "
                               "core of the process's CPU set)"),
-    "XLA_FLAGS": ("", "passed to XLA as usual (parity check sets fast-compile flags when unset)"),
+    "XLA_FLAGS": ("", "passed to XLA as usual (`parity check --fast-compile` sets fast-compile "
+                      "flags when it is unset)"),
     "PMJAX_COMPILE_CACHE": ("=DIR", "the persistent XLA compilation cache folder when "
                                     "--compile-cache is not given (pmjax/compile_cache.py)"),
     "PM_DEBUG": ("=1", "an error prints its Python traceback (as --debug does) instead of the "
