@@ -30,7 +30,7 @@ def _torch_part(t, arrays, cfg):
 
     t.train()
     t.zero_grad(set_to_none=True)
-    loss, _, _ = clip_loss(t, {k: torch.from_numpy(np.ascontiguousarray(v))
+    loss, _ = clip_loss(t, {k: torch.from_numpy(np.ascontiguousarray(v))
                                for k, v in arrays.items()}, cfg)
     loss.backward()
     grads = {k: (p.grad.detach().numpy().copy() if p.grad is not None

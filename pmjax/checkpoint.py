@@ -145,8 +145,11 @@ class Checkpointer:
 
     def _meta(self, trainer, step, epoch, batch_in_epoch, extra):
         model = nnx.merge(trainer.graphdef, trainer.state)[0]
-        return {"step": int(step), "epoch": int(epoch), "batch_in_epoch": int(batch_in_epoch),
-                "data_seed": int(trainer.cfg.train.seed), "config": config_to_dict(trainer.cfg),
+        from pmcore.trainspec import ResumePoint
+
+        point = ResumePoint(step, epoch, batch_in_epoch)
+        return {**point.meta(trainer.cfg.train.seed, jax.process_count()),
+                "config": config_to_dict(trainer.cfg),
                 "llm_identity": model.llm_identity, **(extra or {})}
 
     def save(self, trainer, epoch: int, batch_in_epoch: int, metrics: dict | None = None,

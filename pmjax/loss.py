@@ -12,9 +12,10 @@ from flax import nnx
 
 from pmcore.contract import frame as frame_of
 from pmcore.contract import model_arrays
+from pmcore.trainspec import LOSS_PARTS, frames_trained, streams_on
 from pmjax.layers import split_key_array
 
-__all__ = ["smooth_l1", "best_mode", "frame_loss", "clip_loss"]
+__all__ = ["smooth_l1", "best_mode", "frame_loss", "has_streams", "clip_loss"]
 
 
 def smooth_l1(pred, target, beta: float = 1.0):
@@ -47,15 +48,24 @@ def frame_loss(outputs: dict, frame: dict, cfg=None):
     count = 2.0 * mask.sum()
     others = jnp.where(mask[..., None], err, 0.0).sum() / jnp.maximum(count, 1.0)
     loss = reg + cls + others
-    return loss, {"reg_loss": reg, "cls_loss": cls, "others_reg_loss": others}
+    return loss, dict(zip(LOSS_PARTS, (reg, cls, others)))
+
+
+def has_streams(model) -> bool:
+    """Whether the model has a scene or a trajectory stream (pmcore.trainspec frames rule)."""
+    return streams_on(getattr(model, "scene_interact", None) is not None,
+                      getattr(model, "traj_interact", None) is not None)
 
 
 def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: bool | None = None,
               trim_last: bool | None = None):
-    """Sum of frame losses over the G sub-scenes, memory carried (not detached, D.2).
+    """The clip loss of a (G, B, ...) batch (pmcore.trainspec): a stream model runs the G
+    frames in order with the memory carried (not detached, D.2) and sums their losses; a
+    model without streams runs and trains the last frame only (upstream BaseLightningModule).
 
-    batch: (G, B, ...) arrays. Returns (loss, aux) with aux = {"parts": per-part sums,
-    "frames": [frame loss], "outputs": last frame's outputs, "memory": last memory}.
+    Returns (loss, aux): aux = {"parts": {part: sum over the trained frames}, "frames": [one
+    {"loss", *LOSS_PARTS} per trained frame], "outputs": the last frame's outputs, "memory":
+    the last memory} (pmtorch's clip_loss returns the same, without "memory").
     trim_last (default: the model has an LLM block): the last frame runs with
     need_memory=False, as in pmtorch: its memory is never used, so the frozen block's last
     layer computes only the agent tokens (the same loss; aux["memory"] is then None).
@@ -67,6 +77,14 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
     G = batch["x_valid"].shape[0]
     seeds = split_key_array(key, G)                       # (G, 2): stackable for the scan
     keys = [None] * G if seeds is None else [seeds[g] for g in range(G)]
+    if not has_streams(model):
+        (g,) = frames_trained(G, False)
+        f = frame_of(batch, g)
+        outputs, memory = model(f, None, train=train, key=keys[g],
+                                need_memory=not (trim_last is None or trim_last))
+        loss, p = frame_loss(outputs, f, cfg)
+        return loss, {"parts": dict(p), "frames": [{"loss": loss, **p}],
+                      "outputs": outputs, "memory": memory}
     if trim_last is None:
         trim_last = getattr(model, "llm", None) is not None
     end = G - 1 if trim_last and G > 1 else G             # frames 1..end-1 run in the middle
@@ -76,12 +94,12 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
     outputs, memory = model(f, None, train=train, key=keys[0],
                             need_memory=not (trim_last and G == 1))
     total, p = frame_loss(outputs, f, cfg)
-    frames, parts = [total], dict(p)
+    frames, parts = [{"loss": total, **p}], dict(p)
 
     def add(loss, p):
         nonlocal total, parts
         total = total + loss
-        frames.append(loss)
+        frames.append({"loss": loss, **p})
         parts = {k: parts[k] + p[k] for k in parts}
 
     if end - 1 >= 1 and not scan:
@@ -105,7 +123,7 @@ def clip_loss(model, batch: dict, cfg=None, train: bool = True, key=None, scan: 
         (stats, memory), (losses, p, outs) = jax.lax.scan(body, (stats, memory), xs)
         nnx.update(model, stats)
         total = total + losses.sum()
-        frames += [losses[i] for i in range(end - 1)]
+        frames += [{"loss": losses[i], **{k: p[k][i] for k in p}} for i in range(end - 1)]
         parts = {k: parts[k] + p[k].sum() for k in parts}
         outputs = jax.tree.map(lambda v: v[-1], outs)
     if end < G:

@@ -1,4 +1,5 @@
-"""AdamW with the upstream weight-decay groups, per-epoch warmup-cosine, clip (UPSTREAM_SPEC D.3).
+"""AdamW with the upstream weight-decay groups, clip (UPSTREAM_SPEC D.3); the per-epoch
+warmup-cosine schedule is pmcore.trainspec.lr_at_epoch, traced here on the step count.
 
 Decay applies to Linear and Conv kernels only (leaf name `kernel`); biases, LayerNorm /
 BatchNorm scales, the type embeddings and everything else get none. Frozen arrays are not
@@ -15,9 +16,10 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from pmcore.config import Config, TrainConfig
+from pmcore.config import Config
+from pmcore.trainspec import lr_at_epoch
 
-__all__ = ["decay_mask", "decay_group_sizes", "warmup_epochs", "lr_at_epoch",
+__all__ = ["decay_mask", "decay_group_sizes",
            "clip_by_global_norm_torch", "make_tx", "make_optimizer"]
 
 
@@ -46,20 +48,6 @@ def decay_group_sizes(model: nnx.Module) -> tuple[int, int]:
     return decay, no_decay
 
 
-def warmup_epochs(t: TrainConfig) -> int:
-    return int(round(t.epochs * t.warmup_ratio))
-
-
-def lr_at_epoch(t: TrainConfig, epoch):
-    """WarmupCosLR stepped per epoch: lr (e+1)/w for e < w, then min_lr + cosine to epochs."""
-    w = warmup_epochs(t)
-    e = jnp.asarray(epoch, jnp.result_type(float))   # float32; float64 under jax.enable_x64
-    warm = t.lr * (e + 1.0) / max(w, 1)
-    span = max(t.epochs - w, 1)
-    cos = t.min_lr + 0.5 * (t.lr - t.min_lr) * (1.0 + jnp.cos(jnp.pi * (e - w) / span))
-    return jnp.where(e < w, warm, cos)
-
-
 def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
     """torch.nn.utils.clip_grad_norm_: g * min(1, max_norm / (||g|| + 1e-6))."""
     def init(params):
@@ -83,7 +71,7 @@ def make_tx(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
     spe = max(int(steps_per_epoch), 1)
 
     def schedule(count):
-        return lr_at_epoch(t, count // spe)
+        return lr_at_epoch(t, count // spe, xp=jnp)
 
     return optax.chain(
         clip_by_global_norm_torch(t.grad_clip),

@@ -18,8 +18,11 @@ global batch with `jax.make_array_from_process_local_data`. Only process 0 write
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import os
+import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -29,23 +32,45 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from pmcore.config import Config
 from pmcore.contract import model_arrays
-from pmcore.errors import NonFiniteError
 from pmcore.errors import check_finite_step as _check_finite_step
-from pmjax.loss import clip_loss
+from pmcore.rundata import CURVE_NAME, LOG_NAME, val_summary
+from pmcore.rundir import truncate_log
+from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, eval_due,
+                              frames_run, log_due, lr_at_epoch, next_position, train_row,
+                              val_row)
+from pmjax.loss import clip_loss, has_streams
 from pmjax.optim import make_optimizer
 
-__all__ = ["Trainer", "make_mesh", "shard_batch", "replicate", "init_distributed",
-           "device_metrics"]
+__all__ = ["DistInfo", "init_distributed", "Trainer", "make_mesh", "shard_batch", "replicate",
+           "device_metrics", "run_clip", "evaluate", "fit", "check_finite_eval"]
 
 
-def init_distributed() -> bool:
-    """jax.distributed.initialize() when JAX_COORDINATOR_ADDRESS is set; True if multi-host."""
+@dataclasses.dataclass
+class DistInfo:
+    """rank (process index), world (process count) and the device mesh (None: one device)."""
+
+    rank: int = 0
+    world: int = 1
+    mesh: Mesh | None = None
+    message: str = ""
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed() -> DistInfo:
+    """jax.distributed.initialize() when JAX_COORDINATOR_ADDRESS is set; a mesh over every
+    device when there are several."""
     env = os.environ
     if env.get("JAX_COORDINATOR_ADDRESS") and not jax.distributed.is_initialized():
         jax.distributed.initialize(coordinator_address=env["JAX_COORDINATOR_ADDRESS"],
                                    num_processes=int(env["JAX_NUM_PROCESSES"]),
                                    process_id=int(env["JAX_PROCESS_ID"]))
-    return jax.process_count() > 1
+    mesh = make_mesh() if jax.device_count() > 1 else None
+    return DistInfo(jax.process_index(), jax.process_count(), mesh,
+                    f"{jax.device_count()} {jax.default_backend()} device(s), process "
+                    f"{jax.process_index()}/{jax.process_count()}")
 
 
 def make_mesh(devices=None) -> Mesh:
@@ -103,35 +128,57 @@ def _train_step(graphdef, cfg: Config, state, batch, rng):
     grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g)) for g in jax.tree.leaves(grads)))
     opt.update(model, grads)
     last = {k: v[-1] for k, v in batch.items()}
-    metrics = {"loss": loss, "grad_norm": grad_norm, **aux["parts"],
+    # pmcore.trainspec.TRAIN_METRICS, as pmtorch.train.train_step
+    metrics = {"loss": loss, "grad_norm": grad_norm, **{k: aux["parts"][k] for k in LOSS_PARTS},
                **device_metrics(aux["outputs"], last)}
     return nnx.state((model, opt)), metrics
 
 
-def _eval_step(graphdef, cfg: Config, state, batch):
-    """Runs the clip in eval mode; returns the last frame's y_hat, pi (and loss with targets)."""
-    model, _ = nnx.merge(graphdef, state)
+@functools.lru_cache(maxsize=16)
+def compiled_steps(graphdef, cfg: Config, mesh: Mesh | None):
+    """The train step jitted for a graph and config; cached so that every Trainer of the same
+    model reuses one compilation."""
+    rep = NamedSharding(mesh, P()) if mesh is not None else None
+    kw = {"out_shardings": (rep, rep)} if rep is not None else {}
+    return jax.jit(functools.partial(_train_step, graphdef, cfg), donate_argnums=0, **kw)
+
+
+def _eval_clip(graphdef, state, batch):
+    """Eval mode: the last frame's y_hat, pi and (with targets) the clip loss."""
+    model = nnx.merge(graphdef, state)
     if "target" in batch:
-        loss, aux = clip_loss(model, batch, cfg, train=False)
+        loss, aux = clip_loss(model, batch, None, train=False)
         out = aux["outputs"]
     else:
         loss, mem, out = jnp.zeros(()), None, None
-        G = batch["x_valid"].shape[0]
-        for g in range(G):  # the last frame's memory is unused (as clip_loss's trim_last)
-            out, mem = model({k: v[g] for k, v in batch.items()}, mem, need_memory=g < G - 1)
+        run = frames_run(batch["x_valid"].shape[0], has_streams(model))
+        for g in run:  # the last frame's memory is unused (as clip_loss's trim_last)
+            out, mem = model({k: v[g] for k, v in batch.items()}, mem, need_memory=g != run[-1])
     return {"y_hat": out["y_hat"], "pi": out["pi"], "loss": loss}
 
 
 @functools.lru_cache(maxsize=16)
-def compiled_steps(graphdef, cfg: Config, mesh: Mesh | None):
-    """(train_step, eval_step) jitted for a graph and config; cached so that every Trainer of
-    the same model reuses one compilation."""
+def _eval_program(graphdef, mesh: Mesh | None):
     rep = NamedSharding(mesh, P()) if mesh is not None else None
-    kw = {"out_shardings": (rep, rep)} if rep is not None else {}
-    train = jax.jit(functools.partial(_train_step, graphdef, cfg), donate_argnums=0, **kw)
-    ev = jax.jit(functools.partial(_eval_step, graphdef, cfg),
-                 **({"out_shardings": rep} if rep is not None else {}))
-    return train, ev
+    return jax.jit(functools.partial(_eval_clip, graphdef),
+                   **({"out_shardings": rep} if rep is not None else {}))
+
+
+def _eval_fn(model, mesh: Mesh | None):
+    """batch -> the host outputs of _eval_clip, for the model's present state."""
+    graphdef, state = nnx.split(model)
+    program, state = _eval_program(graphdef, mesh), replicate(state, mesh)
+
+    def run(batch: dict) -> dict:
+        out = program(state, shard_batch(batch, mesh))
+        return {k: np.asarray(v) for k, v in jax.device_get(out).items()}
+    return run
+
+
+def run_clip(model, batch: dict, mesh: Mesh | None = None) -> dict:
+    """Eval-mode forward over the clip; the last frame's outputs (NumPy "y_hat", "pi")."""
+    out = _eval_fn(model, mesh)(batch)
+    return {"y_hat": out["y_hat"], "pi": out["pi"]}
 
 
 class Trainer:
@@ -146,15 +193,12 @@ class Trainer:
         opt = make_optimizer(model, cfg, steps_per_epoch)
         self.graphdef, state = nnx.split((model, opt))
         self.state = replicate(state, mesh)
-        self.train_step, self.eval_step = compiled_steps(self.graphdef, cfg, mesh)
+        self.train_step = compiled_steps(self.graphdef, cfg, mesh)
 
     # conveniences ---------------------------------------------------------------------
     def step(self, batch: dict, rng) -> dict:
         self.state, metrics = self.train_step(self.state, shard_batch(batch, self.mesh), rng)
         return metrics
-
-    def predict(self, batch: dict) -> dict:
-        return self.eval_step(self.state, shard_batch(batch, self.mesh))
 
     @property
     def model(self):
@@ -166,38 +210,24 @@ class Trainer:
 
 
 # ---------------------------------------------------------------------------- epoch loop
-class JsonlLog:
-    """Appends one JSON object per line (only on process 0)."""
-
-    def __init__(self, path):
-        from pathlib import Path
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-
-    def write(self, row: dict) -> None:
-        import json
-        if jax.process_index() != 0:
-            return
-        clean = {k: (float(v) if hasattr(v, "dtype") or isinstance(v, float) else v)
-                 for k, v in row.items()}
-        with self.path.open("a") as f:
-            f.write(json.dumps(clean) + "\n")
-
-
-def evaluate(trainer: Trainer, loader, epoch: int = 0, progress: bool = False) -> dict:
-    """pmcore.metrics.forecast_metrics of the last frame's focal agent, over a loader."""
+def evaluate(model, batches, cfg, info: DistInfo | None = None, on_batch=None) -> dict:
+    """forecast metrics of the last frame's focal agent (pmcore.metrics) over `batches`, and
+    val_loss (the clip loss once per scene); on_batch(batch, outputs) sees each batch's host
+    outputs. The same signature and result as pmtorch.train.evaluate."""
     from pmcore.metrics import MetricAccumulator
-    from tqdm import tqdm
 
-    acc = MetricAccumulator()
-    for batch in tqdm(loader.epoch(epoch), total=len(loader), desc="eval", disable=not progress,
-                      leave=False):
-        out = jax.device_get(trainer.predict(batch))
-        acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], trainer.cfg.eval)
-        # the clip loss of the batch, once per scene: the mean over scenes, as pmtorch
-        acc.add({"val_loss": np.full(out["y_hat"].shape[0], float(out["loss"]))})
+    info = info or DistInfo()
+    acc, run = MetricAccumulator(), _eval_fn(model, info.mesh)
+    for batch in batches:
+        out = run(batch)
+        if on_batch is not None:
+            on_batch(batch, out)
+        if "target" in batch:
+            acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], cfg.eval)
+            acc.add({"val_loss": np.full(out["y_hat"].shape[0], float(out["loss"]))})
     result = acc.compute()
-    result.setdefault("val_loss", float("nan"))
+    if "minADE6" in result:
+        result.setdefault("val_loss", float("nan"))
     return result
 
 
@@ -220,46 +250,106 @@ def check_finite_step(step: int, metrics: dict, batch: dict) -> None:
     _check_finite_step(step, values, batch)
 
 
-def check_finite_eval(step: int, metrics: dict) -> None:
-    bad = {k: v for k, v in metrics.items() if isinstance(v, float) and not np.isfinite(v)}
-    if bad:
-        raise NonFiniteError(f"validation after train step {step}: non-finite {bad}; training "
-                             "stops here and no best checkpoint holds this step")
+def _resume(trainer, ck, resume, out, echo) -> ResumePoint:
+    """Restores `resume` ("latest": the newest intact checkpoint of <out>/checkpoints, or a
+    checkpoint folder) into trainer; the point it restored (step 0 when there is none)."""
+    from pmjax.checkpoint import Checkpointer
+
+    src = ck if str(resume) == "latest" else Checkpointer(Path(resume))
+    try:
+        if src is None or not src.candidates():
+            where = out / "checkpoints" if out is not None else resume
+            echo(f"pmjax train: --resume: no checkpoint in {where}; starting at step 0")
+            return ResumePoint()
+        meta = src.restore_newest(trainer)
+    finally:
+        if src is not None and src is not ck:
+            src.close()
+    point = ResumePoint.from_meta(meta)
+    echo(point.resumed("pmjax train", meta["restored_from"]))
+    return point
 
 
-def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=None,
-        start_epoch: int = 0, start_batch: int = 0, progress: bool = True, echo=None) -> dict:
-    """Epochs of train steps with JSONL logging (`<out>/log.jsonl`, pmcore.rundata: train rows
-    at step 1, every `train.log_every` steps and at each epoch's last step, "split": "train";
-    validation rows "split": "val"), checkpoints every `train.ckpt_every_steps` and at each
-    epoch end, validation + best-k every `train.eval_every_epochs`; each validation is printed
-    as one line (pmcore.rundata.val_summary) through `echo` (default print, on process 0).
-    Resumes at (start_epoch, start_batch); returns the last validation metrics. A non-finite
-    loss, gradient norm or validation metric raises NonFiniteError before it is logged or
-    checkpointed."""
-    import time
-    from pathlib import Path
+def fit(model, cfg, train_loader, val_loader=None, out_dir=None, info: DistInfo | None = None,
+        resume=None, progress: bool = True, echo=print) -> dict:
+    """The epoch loop (pmcore.trainspec: frames, log rows, schedule, resume point). Trains
+    `model` in place (its state is the trained one on return); orbax checkpoints under
+    <out>/checkpoints every train.ckpt_every_steps and at each epoch end, the best
+    train.keep_best by validation minADE6; each validation printed as one line
+    (pmcore.rundata.val_summary) through `echo` (process 0).
+    resume: "latest" or a checkpoint folder; the log is cut back to the restored step.
+    A non-finite loss, gradient norm or validation metric raises NonFiniteError before it is
+    logged or checkpointed.
+    Returns {"step", "epoch", "history": [val rows], "best": folder or None, "complete"}, the
+    same signature and result as pmtorch.train.fit.
+    """
+    from pmjax.checkpoint import Checkpointer
+
+    info = info or DistInfo()
+    t = cfg.train
+    out = Path(out_dir) if out_dir is not None else None
+    if not info.main:
+        echo = lambda *a, **k: None  # noqa: E731
+    n = len(train_loader)
+    trainer = Trainer(model, cfg, n, mesh=info.mesh)
+    log = JsonlLog(out / LOG_NAME if out is not None and info.main else None)
+    ck = Checkpointer(out / "checkpoints", keep_best=t.keep_best) if out is not None else None
+    point = ResumePoint()
+    try:
+        if resume is not None:
+            point = _resume(trainer, ck, resume, out, echo)
+            if log.path is not None:
+                dropped = truncate_log(log.path, point.step)
+                if dropped:
+                    echo(f"pmjax train: dropped {dropped} log rows after step {point.step} "
+                         f"from {log.path}")
+            if point.complete(t.epochs):
+                echo(f"pmjax train: the run in {out} is complete (epoch {point.epoch} of "
+                     f"{t.epochs}); nothing to train")
+                nnx.update(model, nnx.state(trainer.model))
+                return {"step": point.step, "epoch": point.epoch, "history": [], "best": None,
+                        "complete": True}
+        res = _epochs(trainer, cfg, train_loader, val_loader, ck, log, point, info, progress,
+                      echo)
+    finally:
+        if ck is not None:
+            ck.close()
+    nnx.update(model, nnx.state(trainer.model))
+    if log.path is not None and log.path.exists():
+        from pmcore.viz import plot_learning_curve
+        try:
+            plot_learning_curve(log.path, out / CURVE_NAME, title=f"{out.resolve().name}: "
+                                f"learning curve (pmjax, {cfg.name})")
+        except ValueError as e:
+            echo(f"pmjax train: no learning curve: {e}")
+    res["best"] = None
+    if ck is not None and ck.best.all_steps():
+        res["best"] = str(ck.directory / "best")
+    return res
+
+
+def _epochs(trainer, cfg, train_loader, val_loader, ck, log, point, info, progress, echo):
     from tqdm import tqdm
 
-    from pmcore.rundata import LOG_NAME, val_summary
-    from pmjax.optim import lr_at_epoch
-
-    t = trainer.cfg.train
-    log = JsonlLog(Path(out_dir) / LOG_NAME)
-    if echo is None:
-        echo = print if jax.process_index() == 0 else (lambda *a, **k: None)
+    t = cfg.train
+    n = len(train_loader)
     # "rbg" keys: the dropout masks of the train step compile about 3x faster on CPU than with
     # the default threefry (pmjax bench --prng rbg); the stream is still a pure function of the seed.
     rng = jax.random.key(t.seed, impl="rbg")
-    last_val: dict = {}
-    done, first = False, True
-    for epoch in range(start_epoch, t.epochs):
-        lr = float(lr_at_epoch(t, epoch))
-        bar = tqdm(train_loader.epoch(epoch), total=len(train_loader), desc=f"epoch {epoch}",
-                   disable=not progress or jax.process_index() != 0)
+
+    def save(p: ResumePoint, metrics=None):
+        if ck is not None:
+            ck.save(trainer, p.epoch, p.batch_in_epoch, metrics=metrics, best=metrics is not None)
+
+    step, history, done, first, epoch = point.step, [], False, True, point.epoch
+    for epoch in range(point.epoch, t.epochs):
+        lr = lr_at_epoch(t, epoch)
+        bar = tqdm(train_loader.epoch(epoch), total=n, desc=f"epoch {epoch}",
+                   disable=not progress or not info.main, leave=False)
         t0 = time.perf_counter()
-        for i, batch in enumerate(bar):
-            if epoch == start_epoch and i < start_batch:
+        pos = 0
+        for pos, batch in enumerate(bar, start=1):
+            if epoch == point.epoch and pos <= point.batch_in_epoch:
                 continue
             if first:
                 echo(COMPILE_NOTE)
@@ -267,29 +357,28 @@ def fit(trainer: Trainer, train_loader, out_dir, val_loader=None, checkpointer=N
             metrics = trainer.step(batch, rng)
             step = trainer.step_count
             check_finite_step(step, metrics, batch)
-            if step % max(t.log_every, 1) == 0 or step == 1 or i == len(train_loader) - 1:
-                row = {k: float(v) for k, v in jax.device_get(metrics).items()}
-                log.write({"step": step, "epoch": epoch, "split": "train", "lr": lr, **row,
-                           "time_s": time.perf_counter() - t0})
+            if log_due(step, pos, n, t.log_every):
+                row = train_row(step, epoch, lr, jax.device_get(metrics),
+                                time.perf_counter() - t0)
+                log.write(row)
                 bar.set_postfix(loss=f"{row['loss']:.3f}", ade=f"{row['minADE6']:.2f}")
-            if checkpointer and t.ckpt_every_steps and step % t.ckpt_every_steps == 0:
-                checkpointer.save(trainer, epoch, i + 1)
+            if t.ckpt_every_steps and step % t.ckpt_every_steps == 0:
+                save(ResumePoint(step, *next_position(epoch, pos, n)))
             if t.max_steps and step >= t.max_steps:
                 done = True
                 break
-        finished_epoch = not done
-        if checkpointer:
-            checkpointer.save(trainer, epoch + 1 if finished_epoch else epoch,
-                              0 if finished_epoch else i + 1)
-        last_epoch = epoch == t.epochs - 1 or done
-        if val_loader is not None and ((t.eval_every_epochs and (epoch + 1) % t.eval_every_epochs
-                                        == 0) or last_epoch):
-            last_val = evaluate(trainer, val_loader, progress=progress)
-            check_finite_eval(trainer.step_count, last_val)
-            log.write({"step": trainer.step_count, "epoch": epoch, "split": "val", **last_val})
-            echo(val_summary("pmjax train", trainer.step_count, epoch, last_val))
-            if checkpointer:
-                checkpointer.save(trainer, epoch + 1, 0, metrics=last_val, best=True)
+        bar.close()
+        after = ResumePoint(step, *next_position(epoch, pos if done else n, n))
+        if val_loader is not None and eval_due(epoch, done or epoch == t.epochs - 1,
+                                               t.eval_every_epochs):
+            metrics = evaluate(trainer.model, val_loader.epoch(0), cfg, info)
+            check_finite_eval(step, metrics)
+            row = val_row(step, epoch, metrics)
+            history.append(row)
+            log.write(row)
+            echo(val_summary("pmjax train", step, epoch, metrics))
+            save(after, metrics)
+        save(after)
         if done:
             break
-    return last_val
+    return {"step": step, "epoch": epoch, "history": history, "complete": False}

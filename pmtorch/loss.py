@@ -8,9 +8,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from pmcore.trainspec import LOSS_PARTS, frames_trained, streams_on
+
 from .model import to_tensors
 
-__all__ = ["best_mode", "frame_loss", "clip_loss", "others_count", "frames_trained"]
+__all__ = ["best_mode", "frame_loss", "clip_loss", "others_count"]
 
 
 def best_mode(y_hat: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -24,7 +26,8 @@ def others_count(frame: dict) -> torch.Tensor:
 
 
 def frame_loss(outputs: dict, frame: dict, cfg=None, others_denominator=None):
-    """reg + cls + others for one frame -> (loss, {"reg", "cls", "others"}).
+    """reg + cls + others for one frame -> (loss, parts), parts keyed by
+    pmcore.trainspec.LOSS_PARTS ("reg_loss", "cls_loss", "others_reg_loss").
 
     reg: SmoothL1 (beta 1) of the best mode vs the focal target, mean over B*F*2.
     cls: cross-entropy of the pi logits against the best mode.
@@ -47,31 +50,26 @@ def frame_loss(outputs: dict, frame: dict, cfg=None, others_denominator=None):
     denom = mask.sum() if others_denominator is None else others_denominator
     denom = torch.as_tensor(denom, device=sl1.device).to(sl1.dtype)
     others = (sl1 * mask[..., None]).sum() / (2 * torch.clamp(denom, min=1))
-    return reg + cls + others, {"reg": reg, "cls": cls, "others": others}
-
-
-def frames_trained(cfg) -> list[int]:
-    """Frames that carry a loss: all of them for a stream model (the losses are summed), only
-    the last one for a model without streams (upstream BaseLightningModule)."""
-    g = cfg.data.num_frames
-    if cfg.model.scene_stream or cfg.model.trajectory_stream:
-        return list(range(g))
-    return [g - 1]
+    return reg + cls + others, dict(zip(LOSS_PARTS, (reg, cls, others)))
 
 
 def clip_loss(model, arrays: dict, cfg, others_denominators=None):
-    """Runs the G frames of a (G, B, ...) batch in order with the (undetached) memory.
+    """The clip loss of a (G, B, ...) batch (pmcore.trainspec: the G frames in order with the
+    undetached memory for a stream model, the last frame alone without streams).
 
-    Returns (total loss, per-frame parts [{"reg", "cls", "others", "loss"}], last outputs).
+    Returns (loss, aux): aux = {"parts": {part: sum over the trained frames}, "frames": [one
+    {"loss", *LOSS_PARTS} per trained frame], "outputs": the last frame's outputs} (pmjax's
+    clip_loss returns the same structure).
     """
-    frames = frames_trained(cfg)
-    memory, total, parts, out = None, 0.0, [], None
-    run = list(range(cfg.data.num_frames)) if len(frames) > 1 else list(frames)
+    G = cfg.data.num_frames
+    run = frames_trained(G, streams_on(cfg.model.scene_stream, cfg.model.trajectory_stream))
+    memory, total, frames, out = None, 0.0, [], None
     for g in run:
         fr = {k: v[g] for k, v in arrays.items()}
         out, memory = model(fr, memory, need_memory=g != run[-1])  # the last memory is unused
         den = None if others_denominators is None else others_denominators[g]
         loss, p = frame_loss(out, fr, cfg, den)
         total = total + loss
-        parts.append({**p, "loss": loss})
-    return total, parts, out
+        frames.append({"loss": loss, **p})
+    parts = {k: sum(f[k] for f in frames) for k in LOSS_PARTS}
+    return total, {"parts": parts, "frames": frames, "outputs": out}

@@ -1,4 +1,5 @@
-"""Optimiser (UPSTREAM_SPEC D.3): AdamW with two groups, warmup-cosine per epoch, clip by norm.
+"""Optimiser (UPSTREAM_SPEC D.3): AdamW with two groups, clip by norm; the warmup-cosine
+schedule per epoch is pmcore.trainspec.lr_at_epoch.
 
 Decay: the weights of Linear and Conv1d layers. No decay: biases, LayerNorm / BatchNorm /
 RMSNorm weights, the bare type-embedding parameters. Frozen parameters are in no group.
@@ -12,9 +13,9 @@ import torch
 from torch import nn
 
 from pmcore.config import TrainConfig
+from pmcore.trainspec import lr_at_epoch
 
-__all__ = ["param_groups", "warmup_epochs", "lr_at_epoch", "make_optimizer", "set_lr",
-           "clip_gradients"]
+__all__ = ["param_groups", "make_optimizer", "set_lr", "clip_gradients"]
 
 
 def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
@@ -32,19 +33,6 @@ def param_groups(model: nn.Module, weight_decay: float) -> list[dict]:
         grp[1].append(name)
     return [{"params": decay[0], "names": decay[1], "weight_decay": weight_decay},
             {"params": no_decay[0], "names": no_decay[1], "weight_decay": 0.0}]
-
-
-def warmup_epochs(cfg: TrainConfig) -> int:
-    return int(round(cfg.epochs * cfg.warmup_ratio))
-
-
-def lr_at_epoch(cfg: TrainConfig, epoch: int) -> float:
-    """lr * (e+1)/W during warmup, then min_lr + (lr - min_lr)(1 + cos(pi (e-W)/(E-W)))/2."""
-    w = warmup_epochs(cfg)
-    if epoch < w:
-        return cfg.lr * (epoch + 1) / w
-    span = max(cfg.epochs - w, 1)
-    return cfg.min_lr + 0.5 * (cfg.lr - cfg.min_lr) * (1 + math.cos(math.pi * (epoch - w) / span))
 
 
 def make_optimizer(model: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:

@@ -21,10 +21,13 @@ import torch.distributed as dist
 from torch import nn
 
 from pmcore.contract import model_arrays
-from pmcore.errors import NonFiniteError, check_finite_step
+from pmcore.errors import check_finite_step
 from pmcore.metrics import MetricAccumulator, forecast_metric_values
 from pmcore.rundata import LOG_NAME, val_summary
 from pmcore.rundir import truncate_log
+from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, eval_due,
+                              frames_run, log_due, lr_at_epoch, next_position, streams_on,
+                              train_row, val_row)
 
 from .checkpoint import (BestK, CheckpointError, restore_newest, resume_candidates, save_last,
                          _paths)
@@ -32,10 +35,10 @@ from .device import distributed_backend, select_device
 from .layers import set_sync_batchnorm
 from .loss import clip_loss, others_count
 from .model import to_tensors
-from .optim import clip_gradients, lr_at_epoch, make_optimizer, set_lr
+from .optim import clip_gradients, make_optimizer, set_lr
 
 __all__ = ["DistInfo", "init_distributed", "ClipRunner", "wrap_model", "train_step",
-           "run_clip", "evaluate", "fit", "JsonlLog"]
+           "run_clip", "evaluate", "fit"]
 
 
 @dataclasses.dataclass
@@ -119,16 +122,14 @@ def train_step(runner: nn.Module, optimizer, batch: dict, cfg, info: DistInfo | 
     arrays = _arrays(batch, info.device)
     dens = _global_denominators(arrays, cfg, info.world)
     optimizer.zero_grad(set_to_none=True)
-    loss, parts, out = runner(arrays, dens)
+    loss, aux = runner(arrays, dens)
     loss.backward()
     params = [p for g in optimizer.param_groups for p in g["params"]]
     norm = clip_gradients(params, cfg.train.grad_clip)
     optimizer.step()
-    # the log row's names are pmjax's (pmjax.train._train_step)
-    row = {"loss": loss.detach(), "reg_loss": sum(p["reg"].detach() for p in parts),
-           "cls_loss": sum(p["cls"].detach() for p in parts),
-           "others_reg_loss": sum(p["others"].detach() for p in parts),
-           **_batch_metrics(out, arrays["target"][-1][:, 0])}
+    # pmcore.trainspec.TRAIN_METRICS, as pmjax.train._train_step
+    row = {"loss": loss.detach(), **{k: aux["parts"][k].detach() for k in LOSS_PARTS},
+           **_batch_metrics(aux["outputs"], arrays["target"][-1][:, 0])}
     vals = torch.stack([torch.as_tensor(v, dtype=_reduce_dtype(info.device), device=info.device)
                         for v in row.values()])
     if info.world > 1:
@@ -155,9 +156,9 @@ def _eval_clip(model, batch: dict, device) -> tuple[dict, float | None]:
     if "target" not in batch:
         return run_clip(model, batch, device), None
     model.eval()
-    loss, _, out = clip_loss(model, _arrays(batch, device), model.cfg)
-    return {k: v.float().cpu().numpy() for k, v in out.items() if torch.is_tensor(v)}, \
-        float(loss)
+    loss, aux = clip_loss(model, _arrays(batch, device), model.cfg)
+    return {k: v.float().cpu().numpy() for k, v in aux["outputs"].items()
+            if torch.is_tensor(v)}, float(loss)
 
 
 @torch.no_grad()
@@ -165,10 +166,11 @@ def run_clip(model, batch: dict, device=None):
     """Eval-mode forward over the G frames; returns the last frame's outputs (numpy)."""
     model.eval()
     arrays = _arrays(batch, device or model.actor_type_embed.device)
-    memory, out = None, None
-    G = model.cfg.data.num_frames
-    for g in range(G):
-        out, memory = model({k: v[g] for k, v in arrays.items()}, memory, need_memory=g < G - 1)
+    memory, out, m = None, None, model.cfg.model
+    run = frames_run(model.cfg.data.num_frames, streams_on(m.scene_stream, m.trajectory_stream))
+    for g in run:
+        out, memory = model({k: v[g] for k, v in arrays.items()}, memory,
+                            need_memory=g != run[-1])
     return {k: v.float().cpu().numpy() for k, v in out.items() if torch.is_tensor(v)}
 
 
@@ -199,20 +201,6 @@ def evaluate(model, batches, cfg, info: DistInfo | None = None, on_batch=None) -
     return result
 
 
-class JsonlLog:
-    """Appends one JSON object per line (rank 0 only)."""
-
-    def __init__(self, path: Path | None):
-        self.path = path
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-
-    def write(self, row: dict) -> None:
-        if self.path is not None:
-            with open(self.path, "a") as f:
-                f.write(json.dumps(row) + "\n")
-
-
 def _resume_list(resume, out: Path | None) -> list[Path]:
     """The checkpoints to try for `resume`: "latest" -> those of <out>/checkpoints, newest
     first; a path -> that one, then the others of its folder."""
@@ -231,17 +219,18 @@ def _resume_list(resume, out: Path | None) -> list[Path]:
 def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = None,
         info: DistInfo | None = None, resume: str | Path | None = None, progress: bool = True,
         echo=print) -> dict:
-    """The epoch loop. The schedule is set per epoch; checkpoints `last` (every epoch and every
-    train.ckpt_every_steps; the one before is kept as `prev`) and the best train.keep_best by
-    validation minADE6.
+    """The epoch loop (pmcore.trainspec: frames, log rows, schedule, resume point). Trains
+    `model` in place; checkpoints `last` (every epoch and every train.ckpt_every_steps; the one
+    before is kept as `prev`) and the best train.keep_best by validation minADE6.
 
-    train_loader / val_loader: pmcore.batching.BatchLoader (or anything with `.epoch(e)`).
+    train_loader / val_loader: pmcore.batching.BatchLoader (anything with `.epoch(e)` and len).
     resume: "latest" (the newest intact checkpoint of <out>/checkpoints) or a checkpoint path
     (then the others of its folder if it is damaged); the log is cut back to the restored step.
     A non-finite loss, gradient norm or validation metric raises NonFiniteError before it is
     logged or checkpointed.
-    Returns {"step", "epoch", "history": [eval rows], "best": path or None}, and "complete":
-    True (nothing trained) when the restored checkpoint is at the end of the last epoch.
+    Returns {"step", "epoch", "history": [val rows], "best": path or None, "complete"}:
+    complete is True when nothing was left to train (a restored run at its last epoch's end).
+    The same signature and result as pmjax.train.fit.
     """
     info = info or DistInfo()
     tc = cfg.train
@@ -251,85 +240,78 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
     out = Path(out_dir) if out_dir is not None else None
     log = JsonlLog(out / LOG_NAME if out is not None and info.main else None)
     best = BestK(out / "checkpoints", tc.keep_best) if out is not None and info.main else None
-    step, start_epoch, skip = 0, 0, 0
+    point = ResumePoint()
     if resume is not None:
         candidates = _resume_list(resume, out)
         if candidates:
             used, side = restore_newest(candidates, model, opt)
-            step = int(side.get("step", 0))
-            start_epoch, skip = int(side.get("epoch", 0)), int(side.get("batch_in_epoch", 0))
-            echo(f"pmtorch train: resumed from {used} at step {step}, epoch {start_epoch}, "
-                 f"batch {skip}")
+            point = ResumePoint.from_meta(side)
+            echo(point.resumed("pmtorch train", used))
         else:
             echo(f"pmtorch train: --resume: no checkpoint in {out / 'checkpoints'}; starting "
                  "at step 0")
         if log.path is not None:
-            dropped = truncate_log(log.path, step)
+            dropped = truncate_log(log.path, point.step)
             if dropped:
-                echo(f"pmtorch train: dropped {dropped} log rows after step {step} from "
+                echo(f"pmtorch train: dropped {dropped} log rows after step {point.step} from "
                      f"{log.path}")
-        if start_epoch >= tc.epochs:
-            echo(f"pmtorch train: the run in {out} is complete (epoch {start_epoch} of "
+        if point.complete(tc.epochs):
+            echo(f"pmtorch train: the run in {out} is complete (epoch {point.epoch} of "
                  f"{tc.epochs}); nothing to train")
-            return {"step": step, "epoch": start_epoch, "history": [], "best": None,
+            return {"step": point.step, "epoch": point.epoch, "history": [], "best": None,
                     "complete": True}
 
-    def meta(epoch, pos):
-        return {"step": step, "epoch": epoch, "batch_in_epoch": pos, "data_seed": tc.seed,
-                "world": info.world}
+    def save(p: ResumePoint, metrics=None):
+        if not (info.main and out is not None):
+            return
+        meta = p.meta(tc.seed, info.world)
+        if metrics is None:
+            save_last(out / "checkpoints", model, opt, meta)
+        elif best is not None and "minADE6" in metrics:
+            best.consider(metrics["minADE6"], f"step{p.step:08d}", model, opt,
+                          {**meta, "metrics": metrics})
 
-    history, done, epoch = [], False, start_epoch
-    for epoch in range(start_epoch, tc.epochs):
+    step, history, done, epoch = point.step, [], False, point.epoch
+    n = len(train_loader)
+    for epoch in range(point.epoch, tc.epochs):
         lr = lr_at_epoch(tc, epoch)
         set_lr(opt, lr)
         bar = None
         if progress and info.main:
             from tqdm import tqdm
-            bar = tqdm(total=len(train_loader), desc=f"epoch {epoch}", leave=False)
+            bar = tqdm(total=n, desc=f"epoch {epoch}", leave=False)
         t0 = time.perf_counter()
         pos = 0
         for pos, batch in enumerate(train_loader.epoch(epoch), start=1):
             if bar is not None:
                 bar.update(1)
-            if epoch == start_epoch and pos <= skip:
+            if epoch == point.epoch and pos <= point.batch_in_epoch:
                 continue
             row = train_step(runner, opt, batch, cfg, info)
             step += 1
             check_finite_step(step, row, batch)
             if bar is not None:
                 bar.set_postfix(loss=f"{row['loss']:.3f}")
-            if step % max(tc.log_every, 1) == 0 or step == 1 or pos == len(train_loader):
-                log.write({"step": step, "epoch": epoch, "split": "train", "lr": lr, **row,
-                           "time_s": time.perf_counter() - t0})
-            if info.main and out is not None and tc.ckpt_every_steps and \
-                    step % tc.ckpt_every_steps == 0:
-                save_last(out / "checkpoints", model, opt, meta(epoch, pos))
+            if log_due(step, pos, n, tc.log_every):
+                log.write(train_row(step, epoch, lr, row, time.perf_counter() - t0))
+            if tc.ckpt_every_steps and step % tc.ckpt_every_steps == 0:
+                save(ResumePoint(step, *next_position(epoch, pos, n)))
             if tc.max_steps and step >= tc.max_steps:
                 done = True
                 break
         if bar is not None:
             bar.close()
-        finished = pos if done else 0
-        next_epoch = epoch if done and pos < len(train_loader) else epoch + 1
-        last_epoch = done or epoch == tc.epochs - 1
-        every = tc.eval_every_epochs
-        if val_loader is not None and ((every and (epoch + 1) % every == 0) or last_epoch):
+        after = ResumePoint(step, *next_position(epoch, pos if done else n, n))
+        if val_loader is not None and eval_due(epoch, done or epoch == tc.epochs - 1,
+                                               tc.eval_every_epochs):
             metrics = evaluate(model, val_loader.epoch(0), cfg, info)
-            bad = {k: v for k, v in metrics.items() if not np.isfinite(v)}
-            if bad:
-                raise NonFiniteError(f"validation after train step {step}: non-finite {bad}; "
-                                     "training stops here and no best checkpoint holds this step")
-            row = {"step": step, "epoch": epoch, "split": "val", **metrics}
+            check_finite_eval(step, metrics)
+            row = val_row(step, epoch, metrics)
             history.append(row)
             log.write(row)
             echo(val_summary("pmtorch train", step, epoch, metrics))
-            if best is not None and "minADE6" in metrics:
-                best.consider(metrics["minADE6"], f"step{step:08d}", model, opt,
-                              {**meta(next_epoch, finished if next_epoch == epoch else 0),
-                               "metrics": metrics})
-        if info.main and out is not None:
-            save_last(out / "checkpoints", model, opt,
-                      meta(next_epoch, finished if next_epoch == epoch else 0))
+            save(after, metrics)
+        save(after)
         if done:
             break
     if info.main and out is not None and log.path is not None and log.path.exists():
@@ -341,4 +323,6 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
         except ValueError as e:
             echo(f"pmtorch train: no learning curve: {e}")
     return {"step": step, "epoch": epoch, "history": history,
-            "best": str(best.best) if best is not None and best.best else None}
+            "best": str(best.best) if best is not None and best.best else None,
+            "complete": False}
+

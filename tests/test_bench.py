@@ -636,7 +636,7 @@ def test_jax_clip_loss_trim_last_same_losses():
     res = {trim: clip_loss(model, batch, cfg, train=False, trim_last=trim) for trim in (False, True)}
     (l0, a0), (l1, a1) = res[False], res[True]
     assert a1["memory"] is None and a0["memory"] is not None and len(a1["frames"]) == 3
-    np.testing.assert_allclose([float(v) for v in a1["frames"]], [float(v) for v in a0["frames"]],
+    np.testing.assert_allclose([float(v["loss"]) for v in a1["frames"]], [float(v["loss"]) for v in a0["frames"]],
                                rtol=1e-5)
     np.testing.assert_allclose(float(l1), float(l0), rtol=1e-5)
     for k in ("y_hat", "pi"):

@@ -25,7 +25,7 @@ def test_scan_equals_unrolled_loop():
         model = build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 0))
         loss, aux = clip_loss(model, batch, cfg, train=True, scan=scan, trim_last=False)
         stats = jax.tree.map(np.asarray, nnx.state(model, nnx.BatchStat))
-        out[scan] = (float(loss), [float(v) for v in aux["frames"]],
+        out[scan] = (float(loss), [float(v["loss"]) for v in aux["frames"]],
                      jax.tree.map(np.asarray, aux["outputs"]), jax.tree.map(np.asarray, aux["memory"]),
                      stats)
     (l0, f0, o0, m0, s0), (l1, f1, o1, m1, s1) = out[False], out[True]

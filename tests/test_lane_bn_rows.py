@@ -105,7 +105,7 @@ def _torch_step(cfg, batch):
 
     m = build_model(cfg, seed=0).train()
     arrays = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
-    loss, _, _ = clip_loss(m, arrays, cfg)
+    loss, _ = clip_loss(m, arrays, cfg)
     loss.backward()
     sd = m.state_dict()
     stats = {k: sd[k].numpy().copy() for k in sd if ".norm.running_" in k}

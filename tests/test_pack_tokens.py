@@ -54,7 +54,7 @@ def _run_torch(cfg, batch):
             outs[g] = {**{k: v.double().numpy() for k, v in out.items()},
                        **{"mem_" + k: v.double().numpy() for k, v in mem.items()}}
     model.train()
-    loss, _, _ = clip_loss(model, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}, cfg)
+    loss, _ = clip_loss(model, {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}, cfg)
     loss.backward()
     grads = {k: p.grad.double().numpy() for k, p in model.named_parameters() if p.requires_grad}
     return outs, float(loss.detach()), grads

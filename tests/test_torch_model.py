@@ -285,7 +285,8 @@ def test_pack_encoders_valid_rows_only_same_outputs_gradients_and_bn_stats(monke
         rows = {"agents": [], "lanes": []}
         model.hist_embed.register_forward_hook(lambda m, i, o: rows["agents"].append(i[0].shape[0]))
         model.lane_embed.register_forward_hook(lambda m, i, o: rows["lanes"].append(i[0].shape[0]))
-        loss, _, out = clip_loss(model, b, cfg)
+        loss, aux = clip_loss(model, b, cfg)
+        out = aux["outputs"]
         loss.backward()
         bn = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
         res.append((rows, loss, out, {n: p.grad for n, p in model.named_parameters()

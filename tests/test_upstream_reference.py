@@ -286,10 +286,9 @@ def train_torch(model, batch):
     model.train()
     model.zero_grad(set_to_none=True)
     arrays = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
-    loss, parts, _ = clip_loss(model, arrays, model.cfg)
+    loss, aux = clip_loss(model, arrays, model.cfg)
     loss.backward()
-    names = {"loss": "loss", "reg_loss": "reg", "cls_loss": "cls", "others_reg_loss": "others"}
-    parts = [{ours: float(p[theirs]) for ours, theirs in names.items()} for p in parts]
+    parts = [{k: float(v) for k, v in p.items()} for p in aux["frames"]]
     grads = {k: p.grad.double().numpy() for k, p in model.named_parameters() if p.requires_grad}
     sd = model.state_dict()
     bn = {k: sd[k].double().numpy() for k in sd if ".norm.running_" in k}
@@ -320,7 +319,7 @@ def train_jax(model, batch, torch_ref):
              for k, e in table.items() if e.kind == "param" and e.path in flat_g}
     bn = {k: np.asarray(flat_s[e.path].get_value(), np.float64) for k, e in table.items()
           if e.kind == "buffer" and e.path in flat_s}
-    return float(loss), [{"loss": float(x)} for x in frames], grads, bn
+    return float(loss), [{"loss": float(x["loss"])} for x in frames], grads, bn
 
 
 @pytest.mark.parametrize("name,twin", DIRECT)
