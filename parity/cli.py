@@ -5,11 +5,14 @@
     parity convert torch2jax SRC DST        pmtorch checkpoint -> pmjax checkpoint
     parity convert jax2torch SRC DST        pmjax checkpoint -> pmtorch checkpoint
     parity convert upstream CKPT DST --config NAME [--framework torch|jax]
-    parity check --config NAME [NAME ...] | --all  [--weights FILE] [--data DIR | --synthetic N]
+    parity check --config NAME [NAME ...] | --all  [--ckpt FILE] [--data DIR | --synthetic N]
                  [--json FILE] [--direction torch2jax|jax2torch|both] [--width full|ci]
                  [--precision float64|float32] [--tol tap=value] [--forward-only]
     parity bench --config NAME --batch B --steps N [--data DIR | --synthetic N] [--json FILE]
                  [--twins jax,torch] [--llm config|both]    (parity.bench)
+
+--config, --set, --ckpt, --debug and the one-line errors (exit 2) are those of pmjax and
+pmtorch (pmcore.clispec, pmcore.errors).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                          "PM_PACK_BUCKETS", "XLA_FLAGS",
                                                          "PM_DEBUG"),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    from pmcore.clispec import Deprecated, add_config_flag, add_set_flag
     from pmcore.errors import add_debug_flag
 
     add_debug_flag(ap)
@@ -58,8 +62,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = conv.add_parser("upstream", help="upstream Lightning checkpoint -> our checkpoint")
     p.add_argument("ckpt", type=Path)
     p.add_argument("dst", type=Path)
-    p.add_argument("--config", required=True, help="preset name or TOML file of the target model")
-    p.add_argument("--set", action="append", default=[], metavar="section.key=value")
+    add_config_flag(p)
+    add_set_flag(p)
     p.add_argument("--framework", choices=("torch", "jax"), default="torch")
     c = sub.add_parser(
         "check", help="run both twins on one batch and compare every tap",
@@ -72,11 +76,14 @@ def build_parser() -> argparse.ArgumentParser:
         "Exit status: 0 all within tolerance, 1 any row failed, 2 bad arguments.")
     cg = c.add_mutually_exclusive_group(required=True)
     cg.add_argument("--config", nargs="+", metavar="NAME",
-                    help="preset names or TOML files (commas also split); 'all' = every preset "
-                    "in configs/")
+                    help="preset names (configs/) or TOML files, several allowed (commas also "
+                    "split); 'all' = every preset in configs/")
     cg.add_argument("--all", action="store_true", help="every preset in configs/ (= --config all)")
-    c.add_argument("--set", action="append", default=[], metavar="section.key=value")
-    c.add_argument("--weights", type=Path, default=None, help="pmtorch checkpoint to start from")
+    add_set_flag(c)
+    c.add_argument("--ckpt", dest="weights", type=Path, default=None, metavar="PATH",
+                   help="pmtorch checkpoint to start from (default: the preset's seeded "
+                        "initial weights)")
+    c.add_argument("--weights", dest="weights", type=Path, action=Deprecated, new="--ckpt")
     g = c.add_mutually_exclusive_group()
     g.add_argument("--data", type=Path, default=None, help="preprocessed .npz directory")
     g.add_argument("--synthetic", type=int, default=None, metavar="N", help="N synthetic scenarios")

@@ -33,7 +33,7 @@ from pmcore.errors import DataError
 
 __all__ = ["LOG_NAME", "METRICS_NAME", "CONFIG_NAME", "CURVE_NAME", "RUN_MARKERS",
            "RUN_OUTPUTS", "synthetic_counts", "prepare_data", "processed_dir", "split_dataset",
-           "METRIC_UNITS", "val_summary", "metrics_table", "weights_note"]
+           "METRIC_UNITS", "val_summary", "metrics_table", "weights_note", "param_table"]
 
 LOG_NAME = "log.jsonl"
 METRICS_NAME = "metrics.json"
@@ -197,3 +197,10 @@ def weights_note(cfg, ckpt) -> str:
         return f"weights of checkpoint {ckpt}"
     return (f"no --ckpt: the {cfg.name} preset's seeded initial weights (seed {cfg.train.seed}), "
             "untrained")
+
+
+def param_table(name: str, counts: dict) -> str:
+    """`info`'s text in both twins: the totals, then one line per top-level module."""
+    lines = [f"{name}: {counts['trainable']:,} trainable, {counts['frozen']:,} frozen"]
+    lines += [f"  {k:18s} {v:>12,}" for k, v in counts["modules"].items()]
+    return "\n".join(lines)

@@ -1,30 +1,12 @@
-"""`pmjax`: train, evaluate, predict, inspect and benchmark the JAX twin.
+"""`pmjax`: train, evaluate, predict, inspect, benchmark, stream and export the JAX twin.
 
-    pmjax train   --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
-                  [--resume | --overwrite] [--no-progress]
-    pmjax eval    --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
-                  [--ckpt DIR] [--split val]
-    pmjax predict --config FILE [--set k=v]... (--data DIR | --synthetic N) --out DIR
-                  [--ckpt DIR] [--split test]
-    pmjax info    --config FILE [--set k=v]... [--json FILE]
-    pmjax bench   (pmcore.bench_args.add_bench_arguments flags; pmjax.bench.run_bench)
-    pmjax stream  --config FILE [--set k=v]... [--ckpt DIR] --scenario DIR --out DIR
-                  (pmcore.replay.add_stream_arguments flags)
-    pmjax export  --config FILE [--set k=v]... [--ckpt DIR] --out DIR [--shape NxM]...
-                  (pmjax.export: serialized jax.export steps, first and with memory)
+The command line is pmcore.clispec's, the same as `pmtorch`'s (subcommands, flags, help,
+errors, exit codes), and the files are pmcore.rundata's; pmjax adds --compile-cache (a
+persistent XLA compilation cache) to every command but info, and export's --shape NxM
+(serialized jax.export steps, first and with memory, one subfolder per shape).
 
-The same flags, folders and files as `pmtorch` (pmcore.rundata): --data is a preprocessed
-folder (index.json) or a raw AV2 folder <raw>/<split>/<id>/... (preprocessed once into
-<out>/data/processed, the split taken from the folder); --synthetic N writes N train and N//4
-val and test scenes under <out>/data. Training needs a val split and writes <out>/log.jsonl,
-<out>/metrics.json (printed as a table), <out>/config.json, <out>/learning_curve.png, scene
-plots under <out>/plots and checkpoints under <out>/checkpoints; --ckpt defaults to
-<out>/checkpoints (best checkpoint, else latest).
-
-An output folder belongs to one run (pmcore.rundir): a command holds <out>/.lock while it
-writes, and `train` into a folder that holds a run needs --resume (continue from the newest
-intact checkpoint; the log is cut back to its step) or --overwrite (start again). Errors are one
-line on stderr with exit status 2 (pmcore.errors; --debug or PM_DEBUG=1 for the traceback).
+Data parallel over every local device; several hosts with JAX_COORDINATOR_ADDRESS,
+JAX_NUM_PROCESSES and JAX_PROCESS_ID (pmjax.train). Only process 0 writes.
 """
 
 from __future__ import annotations
@@ -34,84 +16,32 @@ import json
 import sys
 from pathlib import Path
 
+from pmcore.clispec import build_parser as _build, echo_for, emit_json, missing_ckpt
 from pmcore.envhelp import environment_help
-from pmcore.errors import RunDirError, add_debug_flag, cli_main, positive_int
+from pmcore.errors import cli_main
 
-__all__ = ["main"]
+__all__ = ["main", "build_parser"]
 
 
+def _extra(name: str, s) -> None:
+    if name != "info":
+        s.add_argument("--compile-cache", metavar="DIR", default=None,
+                       help="persistent XLA compilation cache folder (default "
+                            "$PMJAX_COMPILE_CACHE; off without either): a re-run loads the "
+                            "compiled train step instead of compiling it")
 
-def _parser(argv=None) -> argparse.ArgumentParser:
-    """The parser; with `argv`, the `stream` flags are added only when argv names `stream`
-    (pmcore.replay imports av2 and through it torch: `--help` and the other commands stay
-    fast)."""
-    p = argparse.ArgumentParser(prog="pmjax", description=__doc__.split("\n\n")[0],
-                                epilog=environment_help("PM_MALLOC_TUNE", "PMJAX_COMPILE_CACHE",
-                                                       "JAX_COORDINATOR_ADDRESS", "XLA_FLAGS",
-                                                       "PM_DEBUG"),
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_debug_flag(p)
-    sub = p.add_subparsers(dest="cmd", required=True)
-    helps = {"train": "train (data parallel over every device; JAX_COORDINATOR_ADDRESS for hosts)",
-             "eval": "evaluate a checkpoint on a split (default val): minADE/minFDE/MR/brier",
-             "predict": "predict a split (default test) into an AV2 submission parquet",
-             "info": "parameter counts per top-level module"}
-    for name in ("train", "eval", "predict", "info"):
-        s = sub.add_parser(name, help=helps[name])
-        s.add_argument("--config", required=True, help="preset name or TOML file")
-        s.add_argument("--set", action="append", default=[], metavar="K=V",
-                       help="override section.key=value (repeatable)")
-        if name == "info":
-            s.add_argument("--json", help="write the counts as JSON to this file")
-            continue
-        src = s.add_mutually_exclusive_group(required=True)
-        src.add_argument("--data", help="preprocessed (index.json) or raw AV2 folder "
-                         "(<raw>/<split>/<id>/...)")
-        src.add_argument("--synthetic", type=positive_int, metavar="N",
-                         help="N synthetic train scenes (and N//4 val and test scenes)")
-        s.add_argument("--out", required=True, help="output folder")
-        s.add_argument("--no-progress", action="store_true", help="no progress bars")
-        if name == "train":
-            again = s.add_mutually_exclusive_group()
-            again.add_argument("--resume", action="store_true", help="continue the run in "
-                               "--out from its newest intact checkpoint")
-            again.add_argument("--overwrite", action="store_true", help="replace the run in "
-                               "--out (its checkpoints, log and plots are deleted first)")
-        else:
-            s.add_argument("--ckpt", "--checkpoint", dest="ckpt",
-                           help="checkpoint folder (default <out>/checkpoints)")
-            s.add_argument("--split", default="val" if name == "eval" else "test")
-    from pmcore.bench_args import add_bench_arguments
-    add_bench_arguments(sub.add_parser(
-        "bench", help="throughput, latency, compile time, LLM block rate (pmjax.bench)"))
-    st = sub.add_parser("stream", help="replay a raw AV2 scenario through the online path: "
-                        "per-step latency, predictions.jsonl, an animation (pmcore.replay)")
-    st.add_argument("--config", required=True, help="preset name or TOML file")
-    st.add_argument("--set", action="append", default=[], metavar="K=V",
-                    help="override section.key=value (repeatable)")
-    st.add_argument("--ckpt", help="checkpoint folder (default: the preset's seeded initial "
-                    "weights, untrained)")
-    if argv is None or "stream" in argv:
-        from pmcore.replay import add_stream_arguments
-        add_stream_arguments(st)
-    ex = sub.add_parser("export", help="the stream step as serialized jax.export artefacts "
-                        "(StableHLO): first.jaxexport, step.jaxexport, manifest.json")
-    ex.add_argument("--config", required=True, help="preset name or TOML file")
-    ex.add_argument("--set", action="append", default=[], metavar="K=V",
-                    help="override section.key=value (repeatable)")
-    ex.add_argument("--ckpt", help="checkpoint folder (default: the preset's seeded initial "
-                    "weights, untrained)")
-    ex.add_argument("--out", required=True, help="output folder")
-    ex.add_argument("--shape", action="append", default=[], type=_shape, metavar="NxM",
-                    help="agent and lane counts of one exported pair (repeatable: one "
-                         "subfolder n<N>_m<M> each; default one pair at the minimum buckets)")
-    for s in sub.choices.values():
-        if s.prog.split()[-1] != "info":
-            s.add_argument("--compile-cache", metavar="DIR", default=None,
-                           help="persistent XLA compilation cache folder (default "
-                                "$PMJAX_COMPILE_CACHE; off without either): a re-run "
-                                "loads the compiled train step instead of compiling it")
-    return p
+
+def _export_flags(s) -> None:
+    s.add_argument("--out", required=True, help="output folder")
+    s.add_argument("--shape", action="append", default=[], type=_shape, metavar="NxM",
+                   help="agent and lane counts of one exported pair (repeatable: one "
+                        "subfolder n<N>_m<M> each; default one pair at the minimum buckets)")
+
+
+def build_parser(argv=None) -> argparse.ArgumentParser:
+    return _build("pmjax", __doc__.split("\n\n")[0], environment_help(
+        "PM_MALLOC_TUNE", "PMJAX_COMPILE_CACHE", "JAX_COORDINATOR_ADDRESS", "XLA_FLAGS",
+        "PM_DEBUG"), extra=_extra, export_flags=_export_flags, argv=argv)
 
 
 def _shape(text: str) -> tuple[int, int]:
@@ -125,60 +55,43 @@ def _shape(text: str) -> tuple[int, int]:
     return n, m
 
 
-def _data_root(args, cfg, prog: str, need) -> Path:
+def _data_root(args, cfg, info, need) -> Path:
     """The index.json folder of --data / --synthetic (pmcore.rundata; each host writes its
     own copy, as it reads its own shard)."""
     from pmcore.rundata import prepare_data
 
     return prepare_data(Path(args.out).resolve(), args.data, args.synthetic, cfg,
-                        progress=not args.no_progress, prog=prog, need=need)
+                        progress=not args.quiet and info.main, prog=f"pmjax {args.command}",
+                        need=need)
 
 
-def _lock(args, prog: str):
-    """The run lock of --out (process 0 only; the other hosts write nothing)."""
-    import contextlib
-
-    import jax
-    from pmcore.rundir import RunLock
-
-    if jax.process_index() != 0:
-        return contextlib.nullcontext()
-    return RunLock(Path(args.out), prog)
-
-
-def _trainer(cfg, steps_per_epoch: int):
-    from pmjax.model import build_model
-    import jax
-
-    from pmjax.train import Trainer, make_mesh
-
-    mesh = make_mesh() if jax.device_count() > 1 else None
-    return Trainer(build_model(cfg, seed=cfg.train.seed), cfg, steps_per_epoch, mesh=mesh)
-
-
-def _loader(ds, cfg, shuffle: bool, batch_size=None):
-    import jax
+def _loader(ds, cfg, info, train: bool):
     from pmcore.batching import BatchLoader
 
-    return BatchLoader(ds, cfg, batch_size=batch_size, seed=cfg.train.seed, shuffle=shuffle,
-                       drop_last=shuffle and jax.device_count() > 1,
-                       rank=jax.process_index(), world=jax.process_count())
+    bs = cfg.data.batch_size if train else cfg.eval.batch_size
+    return BatchLoader(ds, cfg, batch_size=bs, seed=cfg.train.seed, shuffle=train,
+                       drop_last=train and info.mesh is not None, rank=info.rank,
+                       world=info.world)
 
 
-def _plots(trainer, loader, out: Path, n: int) -> None:
-    import jax
+def _plots(model, loader, out: Path, n: int, info) -> list[str]:
     from pmcore.metrics import softmax
     from pmcore.viz import batch_item, plot_scene
+    from pmjax.train import run_clip
 
-    done = 0
+    paths: list[str] = []
+    if n <= 0:
+        return paths
     for batch in loader.epoch(0):
-        pred = jax.device_get(trainer.predict(batch))
-        for b in range(batch["x_valid"].shape[1]):
-            if done >= n:
-                return
-            plot_scene(batch_item(batch, b), pred["y_hat"][b], softmax(pred["pi"][b:b + 1])[0],
-                       path=out / f"scene_{batch['scenario_id'][b]}.png")
-            done += 1
+        o = run_clip(model, batch, info.mesh)
+        for b in range(o["y_hat"].shape[0]):
+            sid = str(batch["scenario_id"][b])
+            paths.append(str(plot_scene(batch_item(batch, b), o["y_hat"][b],
+                                        softmax(o["pi"][b:b + 1])[0],
+                                        path=out / "plots" / f"scene_{sid}.png")))
+            if len(paths) >= n:
+                return paths
+    return paths
 
 
 def _ckpt_dir(args) -> Path:
@@ -187,174 +100,149 @@ def _ckpt_dir(args) -> Path:
 
     d = Path(args.ckpt) if args.ckpt else Path(args.out) / "checkpoints"
     if not has_checkpoint(d):
-        raise RunDirError(f"no pmjax checkpoint in {d}: train first (`pmjax train --out "
-                          f"{Path(args.out)}`) or pass --ckpt DIR")
+        raise missing_ckpt("pmjax", d, args.out)
     return d
 
 
-def _restore(trainer, args):
+def _restored(args, cfg, info):
+    """The model of cfg with the weights of --ckpt (its best checkpoint, else its latest)."""
     from pmjax.checkpoint import Checkpointer
+    from pmjax.model import build_model
+    from pmjax.train import Trainer
 
+    trainer = Trainer(build_model(cfg, seed=cfg.train.seed), cfg, 1, mesh=info.mesh)
     ck = Checkpointer(_ckpt_dir(args))
-    meta = ck.restore_newest(trainer, prefer_best=True)
-    print(f"pmjax {args.cmd}: restored step {meta['step']} from {meta['restored_from']}")
-    ck.close()
+    try:
+        meta = ck.restore_newest(trainer, prefer_best=True)
+    finally:
+        ck.close()
+    echo_for(args, info.main)(f"pmjax {args.command}: restored step {meta['step']} from "
+                              f"{meta['restored_from']}")
+    return trainer.model
 
 
-def _cmd_train(args, cfg) -> int:
-    from pmcore.viz import plot_learning_curve
-    from pmjax.checkpoint import Checkpointer
+def _cmd_train(args, cfg, info) -> int:
+    from pmcore.config import config_to_dict
+    from pmcore.rundata import (CONFIG_NAME, LOG_NAME, METRICS_NAME, RUN_MARKERS, RUN_OUTPUTS,
+                                metrics_table, split_dataset)
+    from pmcore.rundir import claim_run_dir, write_atomic
+    from pmjax.info import param_counts
+    from pmjax.model import build_model
     from pmjax.train import fit
 
-    import jax
-    from pmcore.config import config_to_dict
-    from pmcore.rundata import (CONFIG_NAME, CURVE_NAME, LOG_NAME, METRICS_NAME, RUN_MARKERS,
-                                RUN_OUTPUTS, metrics_table, split_dataset)
-    from pmcore.rundir import claim_run_dir, truncate_log, write_atomic
-
     out = Path(args.out).resolve()
-    main_process = jax.process_index() == 0
-    say = print if main_process else (lambda *a, **k: None)
-    if main_process:
+    say = echo_for(args, info.main)
+    say(f"pmjax train: {info.message}")
+    if info.main:
         claim_run_dir(out, RUN_MARKERS, args.resume, args.overwrite, RUN_OUTPUTS, "pmjax train")
-    root = _data_root(args, cfg, "pmjax train", ("train", "val"))
+    root = _data_root(args, cfg, info, ("train", "val"))
     train_ds = split_dataset(root, cfg, "train")
     val_ds = split_dataset(root, cfg, "val", why=" (train validates on the val split, never on "
                            "training scenes)")
     say(f"pmjax train: {len(train_ds)} train / {len(val_ds)} val scenes from {root}")
-    train_loader = _loader(train_ds, cfg, shuffle=True)
-    val_loader = _loader(val_ds, cfg, False, cfg.eval.batch_size)
-    trainer = _trainer(cfg, len(train_loader))
-    ck = Checkpointer(out / "checkpoints", keep_best=cfg.train.keep_best)
-    start_epoch = start_batch = 0
-    if args.resume:
-        if ck.candidates():
-            meta = ck.restore_newest(trainer)
-            start_epoch, start_batch = meta["epoch"], meta["batch_in_epoch"]
-            say(f"pmjax train: resumed from {meta['restored_from']} at step {meta['step']}, "
-                f"epoch {start_epoch}, batch {start_batch}")
-        else:
-            meta = {"step": 0}
-            say(f"pmjax train: --resume: no checkpoint in {ck.directory}; starting at step 0")
-        if main_process:
-            dropped = truncate_log(out / LOG_NAME, meta["step"])
-            if dropped:
-                say(f"pmjax train: dropped {dropped} log rows after step {meta['step']} from "
-                    f"{out / LOG_NAME}")
-        if start_epoch >= cfg.train.epochs:
-            say(f"pmjax train: the run in {out} is complete (epoch {start_epoch} of "
-                f"{cfg.train.epochs}); nothing to train")
-            ck.close()
-            return 0
-    if main_process:
+    model = build_model(cfg, seed=cfg.train.seed)
+    counts = param_counts(model)
+    say(f"pmjax train: parameters: {counts['trainable']:,} trainable, {counts['frozen']:,} "
+        "frozen")
+    if info.main:
         write_atomic(out / CONFIG_NAME, json.dumps(config_to_dict(cfg), indent=1))
-    val = fit(trainer, train_loader, out, val_loader, ck, start_epoch, start_batch,
-              progress=not args.no_progress, echo=say)
-    ck.close()
-    if not main_process:
+    val_loader = _loader(val_ds, cfg, info, False)
+    res = fit(model, cfg, _loader(train_ds, cfg, info, True), val_loader, out, info,
+              resume="latest" if args.resume else None, progress=not args.quiet, echo=say)
+    if res["complete"] or not info.main:
         return 0
-    write_atomic(out / METRICS_NAME, json.dumps(val, indent=1) + "\n")
-    plot_learning_curve(out / LOG_NAME, out / CURVE_NAME, title=f"{out.name}: learning curve "
-                        f"(pmjax, {cfg.name})")
-    _plots(trainer, val_loader, out / "plots", cfg.eval.plot_scenes)
-    print(metrics_table(f"pmjax train: validation metrics after step {trainer.step_count} "
-                        f"({len(val_ds)} val scenes; {out / METRICS_NAME})", val))
+    final = {k: v for k, v in res["history"][-1].items() if k not in ("step", "epoch", "split")}
+    write_atomic(out / METRICS_NAME, json.dumps(final, indent=1) + "\n")
+    plots = _plots(model, val_loader, out, cfg.eval.plot_scenes, info)
+    print(metrics_table(f"pmjax train: validation metrics after step {res['step']} "
+                        f"({len(val_ds)} val scenes; {out / METRICS_NAME})", final))
+    emit_json(args, {"command": "train", "device": info.message, "world": info.world,
+                     "steps": res["step"], "best_checkpoint": res["best"],
+                     "last_checkpoint": str(out / "checkpoints" / "last"), "metrics": final,
+                     "history": res["history"], "params": counts, "plots": plots,
+                     "log": str(out / LOG_NAME)})
     return 0
 
 
-def _restored_split(args, cfg):
-    """The (out dir, loader over --split, restored trainer, scene count) that eval and predict
-    share."""
+def _restored_split(args, cfg, info):
+    """What eval and predict share: (out dir, restored model, dataset of --split)."""
     from pmcore.rundata import split_dataset
 
-    out = Path(args.out).resolve()
     _ckpt_dir(args)  # before any data is written into --out
-    ds = split_dataset(_data_root(args, cfg, f"pmjax {args.cmd}", (args.split,)), cfg,
-                       args.split)
-    loader = _loader(ds, cfg, False, cfg.eval.batch_size)
-    trainer = _trainer(cfg, 1)
-    _restore(trainer, args)
-    return out, loader, trainer, len(ds)
+    ds = split_dataset(_data_root(args, cfg, info, (args.split,)), cfg, args.split)
+    return Path(args.out).resolve(), _restored(args, cfg, info), ds
 
 
-def _cmd_eval(args, cfg) -> int:
+def _cmd_eval(args, cfg, info) -> int:
     from pmcore.rundata import metrics_table
     from pmjax.train import evaluate
 
-    out, loader, trainer, n = _restored_split(args, cfg)
-    metrics = evaluate(trainer, loader, progress=not args.no_progress)
+    out, model, ds = _restored_split(args, cfg, info)
+    loader = _loader(ds, cfg, info, False)
+    metrics = evaluate(model, loader.epoch(0), cfg, info)
     out.mkdir(parents=True, exist_ok=True)
     path = out / f"eval_{args.split}.json"
     path.write_text(json.dumps(metrics, indent=1) + "\n")
-    _plots(trainer, loader, out / "plots", cfg.eval.plot_scenes)
-    print(metrics_table(f"pmjax eval: {args.split} metrics ({n} scenes; {path})", metrics))
+    plots = _plots(model, loader, out, cfg.eval.plot_scenes, info)
+    print(metrics_table(f"pmjax eval: {args.split} metrics ({len(ds)} scenes; {path})", metrics))
+    emit_json(args, {"command": "eval", "split": args.split, "scenes": len(ds),
+                     "metrics": metrics, "plots": plots, "device": info.message})
     return 0
 
 
-def _cmd_predict(args, cfg) -> int:
-    import jax
-    from tqdm import tqdm
+def _cmd_predict(args, cfg, info) -> int:
+    from pmcore.submission import SUBMISSION_NAME, add_predictions, write_submission
+    from pmjax.train import run_clip
 
-    from pmjax.submission import to_global, write_submission
-
-    out, loader, trainer, _ = _restored_split(args, cfg)
-    rows = []
-    for batch in tqdm(loader.epoch(0), total=len(loader), disable=args.no_progress):
-        pred = jax.device_get(trainer.predict(batch))
-        traj = to_global(pred["y_hat"], batch["origin"][-1], batch["theta"][-1])
-        for b in range(traj.shape[0]):
-            rows.append((batch["scenario_id"][b], batch["focal_track_id"][b], traj[b],
-                         pred["pi"][b]))
-    path = write_submission(out / "submission.parquet", rows)
-    print(f"pmjax predict: wrote {len(rows)} scenario predictions to {path}")
+    out, model, ds = _restored_split(args, cfg, info)
+    predictions: dict = {}
+    for batch in _loader(ds, cfg, info, False).epoch(0):
+        add_predictions(predictions, batch, run_clip(model, batch, info.mesh))
+    path = write_submission(predictions, out / SUBMISSION_NAME)
+    print(f"pmjax predict: wrote {len(predictions)} scenario predictions to {path}")
+    emit_json(args, {"command": "predict", "split": args.split, "scenes": len(predictions),
+                     "submission": str(path), "device": info.message})
     return 0
 
 
-def _cmd_info(args, cfg) -> int:
+def _cmd_info(args, cfg, info=None) -> int:
     from flax import nnx
 
+    from pmcore.rundata import param_table
     from pmjax.info import param_counts
     from pmjax.model import PanguMotion
 
-    model = nnx.eval_shape(lambda: PanguMotion(cfg, rngs=nnx.Rngs(0)))
-    counts = param_counts(model)
-    text = json.dumps(counts, indent=1)
-    if args.json:
-        Path(args.json).write_text(text)
-    print(text)
+    counts = param_counts(nnx.eval_shape(lambda: PanguMotion(cfg, rngs=nnx.Rngs(0))))
+    if args.json is None:
+        print(param_table(cfg.name, counts))
+    emit_json(args, counts)
     return 0
 
 
-def _model_and_weights(args, cfg):
+def _model_and_weights(args, cfg, info):
     """(model, what its weights are) for `stream` and `export`: --ckpt's, or the preset's
     seeded initial weights."""
     from pmcore.rundata import weights_note
+    from pmjax.model import build_model
 
-    if args.ckpt:
-        trainer = _trainer(cfg, 1)
-        _restore(trainer, args)
-        model = trainer.model
-    else:
-        from pmjax.model import build_model
-
-        model = build_model(cfg, seed=cfg.train.seed)
+    model = _restored(args, cfg, info) if args.ckpt else build_model(cfg, seed=cfg.train.seed)
     return model, weights_note(cfg, args.ckpt)
 
 
-def _cmd_stream(args, cfg) -> int:
+def _cmd_stream(args, cfg, info) -> int:
     from pmcore.replay import check_scenario, run_stream
     from pmjax.model import Forecaster
 
     check_scenario(args.scenario)  # before the model is built
-    model, weights = _model_and_weights(args, cfg)
+    model, weights = _model_and_weights(args, cfg, info)
     run_stream(args, cfg, lambda: Forecaster(model), "pmjax stream", weights)
     return 0
 
 
-def _cmd_export(args, cfg) -> int:
+def _cmd_export(args, cfg, info) -> int:
     from pmjax.export import export_steps
 
-    model, weights = _model_and_weights(args, cfg)
+    model, weights = _model_and_weights(args, cfg, info)
     print(f"pmjax export: {weights}")
     shapes = args.shape or [(max(8, cfg.data.agent_bucket), max(16, cfg.data.lane_bucket))]
     out = Path(args.out)
@@ -366,35 +254,42 @@ def _cmd_export(args, cfg) -> int:
     return 0
 
 
+COMMANDS = {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict, "info": _cmd_info,
+            "stream": _cmd_stream, "export": _cmd_export}
+
+
 def main(argv=None) -> int:
     """The CLI; every error is one line on stderr with exit status 2 (pmcore.errors)."""
     return cli_main("pmjax", _main, argv)
 
 
 def _main(argv) -> int:
-    args = _parser(argv).parse_args(argv)  # before any heavy import: --help answers at once
+    args = build_parser(argv).parse_args(argv)  # before any heavy import: --help answers at once
     from pmcore.config import load_config
 
-    if args.cmd != "info":
+    if args.command != "info":
         from pmjax.compile_cache import enable_compile_cache
         from pmjax.host import tune_host
         tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
         enable_compile_cache(args.compile_cache)
-    if args.cmd == "bench":
+    if args.command == "bench":
         from pmcore.bench import bench_cli
         from pmjax.bench import run_bench
         return bench_cli(args, run_bench)
     cfg = load_config(args.config, args.set)
-    run = {"train": _cmd_train, "eval": _cmd_eval, "predict": _cmd_predict,
-           "info": _cmd_info, "stream": _cmd_stream, "export": _cmd_export}[args.cmd]
-    if args.cmd == "info":
+    run = COMMANDS[args.command]
+    if args.command == "info":
         return run(args, cfg)
-    if args.cmd in ("eval", "predict") or (args.cmd in ("stream", "export") and args.ckpt):
+    if args.command in ("eval", "predict") or (args.command in ("stream", "export")
+                                               and args.ckpt):
         _ckpt_dir(args)  # no checkpoint: refused before anything is written into --out
     from pmjax.train import init_distributed
-    init_distributed()  # before any JAX computation
-    with _lock(args, f"pmjax {args.cmd}"):
-        return run(args, cfg)
+    info = init_distributed()  # before any JAX computation
+    if args.command == "export" or not info.main:
+        return run(args, cfg, info)
+    from pmcore.rundir import RunLock
+    with RunLock(Path(args.out), f"pmjax {args.command}"):
+        return run(args, cfg, info)
 
 
 if __name__ == "__main__":

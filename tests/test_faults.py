@@ -539,7 +539,7 @@ def test_jax_cli_resume_after_damage_and_kill(tmp_path, capsys):
 
     out = tmp_path / "run"
     argv = ["train", "--config", "tiny", "--synthetic", "4", "--out", str(out),
-            "--no-progress", "--set", "train.epochs=1", "--set", "data.batch_size=2",
+            "--quiet", "--set", "train.epochs=1", "--set", "data.batch_size=2",
             "--set", "train.ckpt_every_steps=1", "--set", "train.log_every=1",
             "--set", "eval.plot_scenes=0"]
     with warnings.catch_warnings():

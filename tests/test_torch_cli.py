@@ -1,4 +1,5 @@
-"""pmtorch CLI: info, train -> eval -> predict on synthetic scenes, torchrun with 2 processes."""
+"""pmtorch CLI: info, train -> eval -> predict on synthetic scenes, torchrun with 2 processes
+(the same command lines through both twins: test_cli_twins.py)."""
 
 import json
 import os
@@ -16,7 +17,7 @@ from pmcore.config import load_config
 from pmtorch.cli import main
 from pmtorch.info import param_counts
 from pmtorch.model import PanguMotion
-from pmtorch.submission import local_to_global
+from pmcore.geometry import to_global
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = ["--set", "train.epochs=1", "--set", "data.batch_size=2", "--set", "eval.plot_scenes=1"]
@@ -64,24 +65,25 @@ def test_train_eval_predict(tmp_path):
         last = rep["last_checkpoint"]
         pre = run / "data" / "processed"
         ev = tmp_path / "eval.json"
-        assert main(["eval", "--checkpoint", last, "--data", str(pre), "--out", str(tmp_path / "e"),
-                     "--json", str(ev), "--quiet"]) == 0
+        tiny = ["--config", "tiny"]
+        assert main(["eval", *tiny, "--ckpt", last, "--data", str(pre), "--out",
+                     str(tmp_path / "e"), "--json", str(ev), "--quiet"]) == 0
         # the checkpoint restores exactly what training evaluated last
         assert json.loads(ev.read_text())["metrics"]["minADE6"] == pytest.approx(
             rep["metrics"]["minADE6"], rel=1e-6)
-        # without --checkpoint, eval takes the best checkpoint of the run in --out
-        assert main(["eval", "--data", str(pre), "--out", str(run), "--json", str(ev),
+        # without --ckpt, eval takes the best checkpoint of the run in --out
+        assert main(["eval", *tiny, "--data", str(pre), "--out", str(run), "--json", str(ev),
                      "--quiet"]) == 0
         assert json.loads(ev.read_text())["metrics"]["minADE6"] == pytest.approx(
             min(r["minADE6"] for r in rep["history"]), rel=1e-6)
         # the run's own synthetic test split: predict right after `train --synthetic N`
-        assert main(["predict", "--synthetic", "4", "--out", str(run), "--quiet"]) == 0
+        assert main(["predict", *tiny, "--synthetic", "4", "--out", str(run), "--quiet"]) == 0
         own = ChallengeSubmission.from_parquet(run / "submission.parquet")
         test_ids = [e["id"] for e in json.loads((pre / "index.json").read_text())["scenarios"]
                     if e["split"] == "test"]
         assert sorted(own.predictions) == sorted(test_ids) and len(test_ids) == 1
         write_synthetic(tmp_path / "test_raw", 2, seed=5, split="test")
-        assert main(["predict", "--checkpoint", last, "--data", str(tmp_path / "test_raw"),
+        assert main(["predict", *tiny, "--ckpt", last, "--data", str(tmp_path / "test_raw"),
                      "--out", str(tmp_path / "p"), "--quiet"]) == 0
     sub = ChallengeSubmission.from_parquet(tmp_path / "p" / "submission.parquet")
     assert len(sub.predictions) == 2
@@ -94,7 +96,7 @@ def test_train_eval_predict(tmp_path):
     # agent mapped to global equals the raw global positions at steps 50..109
     ds = SceneDataset(pre, load_config("tiny").data, split="val")
     sample, scen = ds[0], load_scenario_npz(ds.path(0))
-    glob = local_to_global(sample["target"][-1][0], sample["theta"][-1], sample["origin"][-1])
+    glob = to_global(sample["target"][-1][0], sample["origin"][-1], sample["theta"][-1])
     np.testing.assert_allclose(glob, scen["x_positions"][int(scen["focal_idx"]), 50:110],
                                atol=1e-3)
 

@@ -12,9 +12,8 @@ import torch
 import torch.multiprocessing as mp
 
 from pmcore.config import load_config
-from pmtorch.loss import best_mode, frame_loss
 from pmtorch.model import PanguMotion, build_model
-from pmtorch.optim import lr_at_epoch, make_optimizer, param_groups
+from pmtorch.optim import make_optimizer, param_groups
 from pmtorch.train import ClipRunner, DistInfo, train_step, wrap_model
 from torch_fakes import fake_batch
 
@@ -42,46 +41,7 @@ def test_weight_decay_groups_equal_anchors(preset, decay, no_decay):
     assert not any(n.startswith("llm.") for n in g[0]["names"] + g[1]["names"])
 
 
-def test_schedule_matches_spec():
-    tc = load_config("pangumotion").train  # 80 epochs, warmup round(80 * 0.167) = 13
-    assert math.isclose(lr_at_epoch(tc, 0), 1e-3 / 13)
-    assert math.isclose(lr_at_epoch(tc, 12), 1e-3)
-    assert math.isclose(lr_at_epoch(tc, 13), 1e-3)
-    e = 40
-    want = 1e-5 + 0.5 * (1e-3 - 1e-5) * (1 + math.cos(math.pi * (e - 13) / 67))
-    assert math.isclose(lr_at_epoch(tc, e), want)
-    assert lr_at_epoch(tc, 79) < 2e-5
-
-
-def test_frame_loss_by_hand():
-    g = torch.Generator().manual_seed(0)
-    B, N, K, Fs = 3, 4, 6, 60
-    y_hat = torch.randn(B, K, Fs, 2, generator=g) * 3
-    pi = torch.randn(B, K, generator=g)
-    others = torch.randn(B, N - 1, Fs, 2, generator=g)
-    target = torch.randn(B, N, Fs, 2, generator=g) * 3
-    valid = torch.rand(B, N, Fs, generator=g) > 0.3
-    fr = {"target": target.numpy(), "target_valid": valid.numpy()}
-    loss, parts = frame_loss({"y_hat": y_hat, "pi": pi, "y_hat_others": others}, fr)
-
-    def sl1(d):
-        d = d.abs()
-        return torch.where(d < 1, 0.5 * d * d, d - 0.5)
-    reg = cls = 0.0
-    for b in range(B):
-        ade = [sum(float(torch.dist(y_hat[b, k, t], target[b, 0, t])) for t in range(Fs))
-               for k in range(K)]
-        k = int(np.argmin(ade))
-        reg += float(sl1(y_hat[b, k] - target[b, 0]).mean()) / B
-        cls += float(-torch.log_softmax(pi[b], 0)[k]) / B
-    sel = valid[:, 1:]
-    oth = float(sl1(others - target[:, 1:])[sel].mean())
-    assert math.isclose(float(parts["reg"]), reg, rel_tol=1e-5)
-    assert math.isclose(float(parts["cls"]), cls, rel_tol=1e-5)
-    assert math.isclose(float(parts["others"]), oth, rel_tol=1e-5)
-    assert math.isclose(float(loss), reg + cls + oth, rel_tol=1e-5)
-    assert torch.equal(best_mode(y_hat, target[:, 0]),
-                       torch.linalg.norm(y_hat - target[:, :1], dim=-1).sum(-1).argmin(-1))
+# the schedule and a hand-checked frame loss of both twins: test_train_spec.py
 
 
 def test_frozen_block_unchanged_and_not_optimised():
