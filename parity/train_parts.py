@@ -1,8 +1,9 @@
 """The training half of `parity check`: clip loss, gradients, BatchNorm statistics, one step.
 
-Both twins run the G frames in train mode (BatchNorm batch statistics; dropout is already off)
-with the undetached memory, each with its own loss code (`pmtorch.loss.clip_loss`,
-`pmjax.loss.clip_loss`). Gradients are mapped to torch keys with parity.naming and compared
+Both twins run the frames pmcore.trainspec.frames_trained names (the G frames with the
+undetached memory for a stream model, the last frame alone without streams) in train mode
+(BatchNorm batch statistics; dropout is already off), each with its own loss code
+(`pmtorch.loss.clip_loss`, `pmjax.loss.clip_loss`). Gradients are mapped to torch keys with parity.naming and compared
 relative to the gradient's norm (floored at GRAD_FLOOR x the global norm). The step is each
 twin's own optimizer (clip, AdamW with weight-decay groups) at the epoch-0 learning rate.
 

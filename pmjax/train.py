@@ -1,4 +1,5 @@
-"""Jitted train / eval steps, data parallelism and the epoch loop.
+"""Jitted train / eval steps, data parallelism and the epoch loop (the run's meaning:
+pmcore.trainspec; `fit`, `evaluate` and `run_clip` have pmtorch.train's signatures and results).
 
 The state is the nnx.State of (model, optimizer): params, BatchNorm stats, the Frozen LLM
 arrays, the optax state and the step count. `train_step(state, batch, rng)` is a pure jitted
@@ -182,10 +183,11 @@ def run_clip(model, batch: dict, mesh: Mesh | None = None) -> dict:
 
 
 class Trainer:
-    """Holds the graph definition, the state and the jitted steps of one run.
+    """Holds the graph definition, the state and the jitted train step of one run (fit's
+    steps; evaluation runs on `trainer.model` through `evaluate` / `run_clip`).
 
-    `train_step(state, batch, rng) -> (state, metrics)` and `eval_step(state, batch)` are pure
-    jitted functions; `step` / `predict` are conveniences that shard the NumPy batch.
+    `train_step(state, batch, rng) -> (state, metrics)` is a pure jitted function; `step` is a
+    convenience that shards the NumPy batch.
     """
 
     def __init__(self, model, cfg: Config, steps_per_epoch: int, mesh: Mesh | None = None):

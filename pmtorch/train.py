@@ -1,4 +1,6 @@
-"""Training and evaluation: steps, the epoch loop, JSONL log, checkpoints, DDP via torchrun.
+"""Training and evaluation: steps, the epoch loop, checkpoints, DDP via torchrun (the run's
+meaning: pmcore.trainspec; `fit`, `evaluate` and `run_clip` have pmjax.train's signatures and
+results).
 
 A batch is the NumPy dict of pmcore.batching.collate ((G, B, ...) arrays + META_FIELDS).
 Data parallelism: `init_distributed` reads torchrun's environment (RANK, WORLD_SIZE,

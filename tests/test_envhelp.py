@@ -21,7 +21,7 @@ def _read_by_the_code() -> set[str]:
 
 def test_every_variable_read_is_in_the_help():
     from parity.cli import build_parser as parity_parser
-    from pmjax.cli import _parser as pmjax_parser
+    from pmjax.cli import build_parser as pmjax_parser
     from pmtorch.cli import build_parser as pmtorch_parser
 
     read = _read_by_the_code()
