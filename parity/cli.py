@@ -35,8 +35,7 @@ def _layers(text: str) -> list[int]:
 
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="parity", description=__doc__.split("\n")[0],
-                                 epilog=environment_help("PM_MALLOC_TUNE", "PM_PREPACK",
-                                                         "PM_PACK_BUCKETS", "XLA_FLAGS",
+                                 epilog=environment_help("PM_MALLOC_TUNE", "XLA_FLAGS",
                                                          "PM_DEBUG"),
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     from pmcore.clispec import Deprecated, add_config_flag, add_set_flag

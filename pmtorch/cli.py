@@ -48,7 +48,7 @@ def _export_flags(s) -> None:
 
 def build_parser(argv=None) -> argparse.ArgumentParser:
     return _build("pmtorch", __doc__.split("\n\n")[0], environment_help(
-        "PM_MALLOC_TUNE", "PM_PREPACK", "PM_PACK_BUCKETS", "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
+        "PM_MALLOC_TUNE", "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
         "TORCH_DEVICE_BACKEND_AUTOLOAD", "PM_DEBUG"), extra=_extra, export_flags=_export_flags,
         argv=argv)
 
