@@ -132,11 +132,15 @@ class ResumePoint:
     epoch: int = 0
     batch_in_epoch: int = 0
 
-    def meta(self, data_seed: int, world: int = 1) -> dict:
-        """The resume keys of a checkpoint's metadata (both twins' checkpoints)."""
-        return {"step": int(self.step), "epoch": int(self.epoch),
-                "batch_in_epoch": int(self.batch_in_epoch), "data_seed": int(data_seed),
-                "world": int(world)}
+    def meta(self, data_seed: int, world: int = 1, loader=None) -> dict:
+        """The resume keys of a checkpoint's metadata (both twins' checkpoints); `loader`: the
+        train loader, whose `state()` (pmjax.data / pmtorch.data) is kept as "loader"."""
+        out = {"step": int(self.step), "epoch": int(self.epoch),
+               "batch_in_epoch": int(self.batch_in_epoch), "data_seed": int(data_seed),
+               "world": int(world)}
+        if loader is not None and hasattr(loader, "state"):
+            out["loader"] = loader.state()
+        return out
 
     @classmethod
     def from_meta(cls, meta: dict) -> "ResumePoint":

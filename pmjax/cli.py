@@ -66,12 +66,14 @@ def _data_root(args, cfg, info, need) -> Path:
 
 
 def _loader(ds, cfg, info, train: bool):
-    from pmcore.batching import BatchLoader
+    """Grain (pmjax.data): data.num_workers worker processes for training; evaluation, read
+    again at every validation, in this process (no worker start-up per pass)."""
+    from pmjax.data import make_loader
 
     bs = cfg.data.batch_size if train else cfg.eval.batch_size
-    return BatchLoader(ds, cfg, batch_size=bs, seed=cfg.train.seed, shuffle=train,
+    return make_loader(ds, cfg, batch_size=bs, seed=cfg.train.seed, shuffle=train,
                        drop_last=train and info.mesh is not None, rank=info.rank,
-                       world=info.world)
+                       world=info.world, num_workers=None if train else 0)
 
 
 def _plots(model, loader, out: Path, n: int, info) -> list[str]:
@@ -85,6 +87,11 @@ def _plots(model, loader, out: Path, n: int, info) -> list[str]:
     for batch in loader.epoch(0):
         o = run_clip(model, batch, info.mesh)
         for b in range(o["y_hat"].shape[0]):
+            if not info.main:  # a process other than the first: the collective predictions only
+                paths.append("")
+                if len(paths) >= n:
+                    return []
+                continue
             sid = str(batch["scenario_id"][b])
             paths.append(str(plot_scene(batch_item(batch, b), o["y_hat"][b],
                                         softmax(o["pi"][b:b + 1])[0],
@@ -149,11 +156,13 @@ def _cmd_train(args, cfg, info) -> int:
     val_loader = _loader(val_ds, cfg, info, False)
     res = fit(model, cfg, _loader(train_ds, cfg, info, True), val_loader, out, info,
               resume="latest" if args.resume else None, progress=not args.quiet, echo=say)
-    if res["complete"] or not info.main:
+    if res["complete"]:
+        return 0
+    plots = _plots(model, val_loader, out, cfg.eval.plot_scenes, info)  # collective
+    if not info.main:
         return 0
     final = {k: v for k, v in res["history"][-1].items() if k not in ("step", "epoch", "split")}
     write_atomic(out / METRICS_NAME, json.dumps(final, indent=1) + "\n")
-    plots = _plots(model, val_loader, out, cfg.eval.plot_scenes, info)
     print(metrics_table(f"pmjax train: validation metrics after step {res['step']} "
                         f"({len(val_ds)} val scenes; {out / METRICS_NAME})", final))
     emit_json(args, {"command": "train", "device": info.message, "world": info.world,

@@ -225,7 +225,11 @@ def evaluate(model, batches, cfg, info: DistInfo | None = None, on_batch=None) -
         if on_batch is not None:
             on_batch(batch, out)
         if "target" in batch:
-            acc.update(out["y_hat"], out["pi"], batch["target"][-1][:, 0], cfg.eval)
+            y = batch["target"][-1][:, 0]
+            if info.world > 1:  # this process's rows -> the global batch's, in its order
+                from jax.experimental import multihost_utils
+                y = np.asarray(multihost_utils.process_allgather(y, tiled=True))
+            acc.update(out["y_hat"], out["pi"], y, cfg.eval)
             acc.add({"val_loss": np.full(out["y_hat"].shape[0], float(out["loss"]))})
     result = acc.compute()
     if "minADE6" in result:
@@ -252,7 +256,7 @@ def check_finite_step(step: int, metrics: dict, batch: dict) -> None:
     _check_finite_step(step, values, batch)
 
 
-def _resume(trainer, ck, resume, out, echo) -> ResumePoint:
+def _resume(trainer, ck, resume, out, loader, echo) -> ResumePoint:
     """Restores `resume` ("latest": the newest intact checkpoint of <out>/checkpoints, or a
     checkpoint folder) into trainer; the point it restored (step 0 when there is none)."""
     from pmjax.checkpoint import Checkpointer
@@ -268,6 +272,8 @@ def _resume(trainer, ck, resume, out, echo) -> ResumePoint:
         if src is not None and src is not ck:
             src.close()
     point = ResumePoint.from_meta(meta)
+    if hasattr(loader, "restore"):
+        loader.restore(meta.get("loader"))  # the Grain iterator's saved state
     echo(point.resumed("pmjax train", meta["restored_from"]))
     return point
 
@@ -299,7 +305,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir=None, info: DistInfo 
     point = ResumePoint()
     try:
         if resume is not None:
-            point = _resume(trainer, ck, resume, out, echo)
+            point = _resume(trainer, ck, resume, out, train_loader, echo)
             if log.path is not None:
                 dropped = truncate_log(log.path, point.step)
                 if dropped:
@@ -341,18 +347,19 @@ def _epochs(trainer, cfg, train_loader, val_loader, ck, log, point, info, progre
 
     def save(p: ResumePoint, metrics=None):
         if ck is not None:
-            ck.save(trainer, p.epoch, p.batch_in_epoch, metrics=metrics, best=metrics is not None)
+            extra = {"loader": train_loader.state()} if hasattr(train_loader, "state") else None
+            ck.save(trainer, p.epoch, p.batch_in_epoch, metrics=metrics, extra=extra,
+                    best=metrics is not None)
 
     step, history, done, first, epoch = point.step, [], False, True, point.epoch
     for epoch in range(point.epoch, t.epochs):
         lr = lr_at_epoch(t, epoch)
-        bar = tqdm(train_loader.epoch(epoch), total=n, desc=f"epoch {epoch}",
+        skip = point.batch_in_epoch if epoch == point.epoch else 0  # loader.epoch's start
+        bar = tqdm(train_loader.epoch(epoch, skip), total=n, initial=skip, desc=f"epoch {epoch}",
                    disable=not progress or not info.main, leave=False)
         t0 = time.perf_counter()
-        pos = 0
-        for pos, batch in enumerate(bar, start=1):
-            if epoch == point.epoch and pos <= point.batch_in_epoch:
-                continue
+        pos = skip
+        for pos, batch in enumerate(bar, start=skip + 1):
             if first:
                 echo(COMPILE_NOTE)
                 first = False

@@ -266,7 +266,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
     def save(p: ResumePoint, metrics=None):
         if not (info.main and out is not None):
             return
-        meta = p.meta(tc.seed, info.world)
+        meta = p.meta(tc.seed, info.world, train_loader)
         if metrics is None:
             save_last(out / "checkpoints", model, opt, meta)
         elif best is not None and "minADE6" in metrics:
@@ -283,12 +283,13 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
             from tqdm import tqdm
             bar = tqdm(total=n, desc=f"epoch {epoch}", leave=False)
         t0 = time.perf_counter()
-        pos = 0
-        for pos, batch in enumerate(train_loader.epoch(epoch), start=1):
+        first = point.batch_in_epoch if epoch == point.epoch else 0  # loader.epoch's start
+        pos = first
+        if bar is not None:
+            bar.update(first)
+        for pos, batch in enumerate(train_loader.epoch(epoch, first), start=first + 1):
             if bar is not None:
                 bar.update(1)
-            if epoch == point.epoch and pos <= point.batch_in_epoch:
-                continue
             row = train_step(runner, opt, batch, cfg, info)
             step += 1
             check_finite_step(step, row, batch)
