@@ -8,7 +8,7 @@ framework needs (pmtorch: --device, --threads; pmjax: --compile-cache) through `
                    [--ckpt PATH] [--split val] [--quiet] [--json [FILE]]
     <twin> predict (as eval, --split test)          -> <out>/submission.parquet
     <twin> info    --config NAME [--set K=V]... [--json [FILE]]
-    <twin> bench   (pmcore.bench_args flags)
+    <twin> bench   (pmbench.args flags)
     <twin> stream  --config NAME [--set K=V]... [--ckpt PATH] --scenario DIR --out DIR ...
     <twin> export  --config NAME [--set K=V]... [--ckpt PATH] --out PATH ...
 
@@ -116,7 +116,7 @@ def build_parser(prog: str, description: str, epilog: str, extra=None, stream_fl
     for name in COMMANDS:
         s = sub.add_parser(name, help=COMMAND_HELP[name], description=COMMAND_HELP[name])
         if name == "bench":
-            from pmcore.bench_args import add_bench_arguments
+            from pmbench.args import add_bench_arguments
             add_bench_arguments(s)
         else:
             add_config_flag(s)

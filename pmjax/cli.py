@@ -282,7 +282,7 @@ def _main(argv) -> int:
         tune_host()  # before any JAX computation (pmjax/host.py); PM_MALLOC_TUNE=0: off
         enable_compile_cache(args.compile_cache)
     if args.command == "bench":
-        from pmcore.bench import bench_cli
+        from pmbench.report import bench_cli
         from pmjax.bench import run_bench
         return bench_cli(args, run_bench)
     cfg = load_config(args.config, args.set)

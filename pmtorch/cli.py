@@ -48,7 +48,7 @@ def _export_flags(s) -> None:
 
 def build_parser(argv=None) -> argparse.ArgumentParser:
     return _build("pmtorch", __doc__.split("\n\n")[0], environment_help(
-        "PM_MALLOC_TUNE", "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
+        "OMP_WAIT_POLICY", "OMP_NUM_THREADS",
         "TORCH_DEVICE_BACKEND_AUTOLOAD", "PM_DEBUG"), extra=_extra, export_flags=_export_flags,
         argv=argv)
 
@@ -323,11 +323,8 @@ def main(argv=None) -> int:
 
 def _main(argv) -> int:
     args = build_parser(argv).parse_args(argv)  # before any heavy import: --help answers at once
-    from pmcore.malloc import tune_malloc
-
-    tune_malloc()  # freed tensors stay in the heap (pmcore/malloc.py); PM_MALLOC_TUNE=0: off
-    if args.command in ("train", "eval", "predict", "stream"):
-        _passive_openmp()
+    if args.command in ("train", "eval", "predict", "stream") or getattr(args, "latency", False):
+        _passive_openmp()   # bench --latency times the deployment step as `stream` runs it
         from pmtorch.device import set_cpu_threads
 
         args.threads_note = set_cpu_threads(args.threads)  # 0: pmtorch.device.cpu_threads
@@ -336,7 +333,7 @@ def _main(argv) -> int:
 
         torch.set_num_threads(args.threads)
     if args.command == "bench":
-        from pmcore.bench import bench_cli
+        from pmbench.report import bench_cli
         from pmtorch.bench import run_bench
         return bench_cli(args, run_bench)
     from pmcore.config import load_config

@@ -13,7 +13,7 @@ NAMED = re.compile(r"""["']((?:PM|PMJAX)_[A-Z_]+)["']""")
 
 def _read_by_the_code() -> set[str]:
     names = set()
-    for pkg in ("pmcore", "pmjax", "pmtorch", "parity"):
+    for pkg in ("pmcore", "pmbench", "pmjax", "pmtorch", "parity"):
         for path in (ROOT / pkg).rglob("*.py"):
             names |= set(NAMED.findall(path.read_text()))
     return names
@@ -31,7 +31,7 @@ def test_every_variable_read_is_in_the_help():
              "pmjax": pmjax_parser().format_help()}
     for name in read:
         assert any(f"  {name}=" in h for h in helps.values()), name
-    assert "PM_MALLOC_TUNE=0" in helps["pmtorch"] and "PM_MALLOC_TUNE=0" in helps["pmjax"]
+    assert "PM_MALLOC_TUNE=0" in helps["pmjax"] and "PM_MALLOC_TUNE" not in helps["pmtorch"]
     assert "PMJAX_COMPILE_CACHE" in read                                  # named through a constant
     for name in ("PMJAX_COMPILE_CACHE=DIR", "JAX_COORDINATOR_ADDRESS=HOST:PORT"):
         assert f"  {name}" in helps["pmjax"], name
