@@ -61,9 +61,9 @@ fi
 TRAIN_SET=(--set "train.max_steps=$STEPS" --set train.epochs=1 --set train.eval_every_epochs=1
            --set eval.plot_scenes=0)
 for dtype in float32 bfloat16; do
-  step "pmjax train ($dtype)" 240 pmjax train --config tiny --synthetic 8 --no-progress \
+  step "pmjax train ($dtype)" 240 pmjax train --config tiny --synthetic 8 --quiet \
     --out "$OUT/jax_$dtype" --overwrite "${TRAIN_SET[@]}" --set "llm.compute_dtype=$dtype"
-  step "pmtorch train ($dtype)" 180 pmtorch train --config tiny --synthetic 8 --no-progress \
+  step "pmtorch train ($dtype)" 180 pmtorch train --config tiny --synthetic 8 --quiet \
     --device "$TDEV" --out "$OUT/torch_$dtype" --overwrite "${TRAIN_SET[@]}" \
     --set "llm.compute_dtype=$dtype"
 done

@@ -118,7 +118,7 @@ def test_pmjax_train_command_on_two_processes(tmp_path):
 
     def cmd(out, batch):
         args = ["train", "--config", "tiny", "--data", str(tmp_path / "data"), "--out",
-                str(out), "--no-progress", *sum([["--set", s] for s in sets], []),
+                str(out), "--quiet", *sum([["--set", s] for s in sets], []),
                 "--set", f"data.batch_size={batch}"]
         return [sys.executable, "-c", "import sys; from pmjax.cli import main; "
                 "sys.exit(main(sys.argv[1:]))", *args]
