@@ -61,7 +61,8 @@ def test_torch_fast_train_step_equals_reference(buckets):
     for cfg in cfgs:
         model = _torch_build(cfg).double().train()
         rows = _torch_rows(model)
-        loss, _, out = clip_loss(model, b, cfg)
+        loss, aux = clip_loss(model, b, cfg)
+        out = aux["outputs"]
         loss.backward()
         bn = {k: v.clone() for k, v in model.state_dict().items() if "running" in k}
         grads = {n: p.grad for n, p in model.named_parameters() if p.requires_grad}

@@ -136,11 +136,12 @@ def test_jax_fit_killed_mid_epoch_resumes_exactly(scenes, tmp_path):
 
     import jax
 
+    from flax import nnx
+
     from pmcore.llm_weights import random_llm_weights
-    from pmjax.checkpoint import Checkpointer
     from pmjax.data import GrainLoader
     from pmjax.model import build_model
-    from pmjax.train import Trainer, fit
+    from pmjax.train import fit
 
     cfg, ds, _ = scenes
 
@@ -148,23 +149,16 @@ def test_jax_fit_killed_mid_epoch_resumes_exactly(scenes, tmp_path):
         c = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, max_steps=max_steps))
         loader = GrainLoader(ds, c, batch_size=4, seed=0, shuffle=True, rank=0, world=1,
                              num_workers=1)
-        trainer = Trainer(build_model(c, llm_tensors=random_llm_weights(c.llm, 0)), c,
-                          len(loader))
-        ck = Checkpointer(out, keep_best=1)
-        start = (0, 0)
-        if resume:
-            meta = ck.restore_newest(trainer)
-            start = (meta["epoch"], meta["batch_in_epoch"])
-            loader.restore(meta["loader"])
-        fit(trainer, loader, out, None, ck, *start, progress=False, echo=lambda *a: None)
-        ck.close()
+        model = build_model(c, llm_tensors=random_llm_weights(c.llm, 0))
+        res = fit(model, c, loader, None, out, resume="latest" if resume else None,
+                  progress=False, echo=lambda *a: None)   # the loader state: in the checkpoint
         loader.close()
-        return trainer
+        return res["step"], model
 
-    straight = run(tmp_path / "a", 0)
-    assert straight.step_count == 6
-    assert run(tmp_path / "b", 4).step_count == 4
-    resumed = run(tmp_path / "b", 0, resume=True)
-    assert resumed.step_count == 6
-    for a, b in zip(jax.tree.leaves(straight.state), jax.tree.leaves(resumed.state)):
+    steps, straight = run(tmp_path / "a", 0)
+    assert steps == 6
+    assert run(tmp_path / "b", 4)[0] == 4
+    steps, resumed = run(tmp_path / "b", 0, resume=True)
+    assert steps == 6
+    for a, b in zip(jax.tree.leaves(nnx.state(straight)), jax.tree.leaves(nnx.state(resumed))):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
