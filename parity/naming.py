@@ -154,7 +154,7 @@ def _kind_of(var) -> str:
 
 def _jax_leaves(jax_model) -> dict[tuple, object]:
     """The pmjax model's state leaves that have a pmtorch counterpart (not its RNG state, not
-    the FrozenCopy arrays derived from its kernels)."""
+    the FrozenCopy arrays pmjax.fast derives from its kernels)."""
     from flax import nnx
 
     from pmjax.layers import FrozenCopy
@@ -201,9 +201,9 @@ def torch_to_jax(torch_model, jax_model, state_dict: dict | None = None) -> dict
                               f"{tuple(cur.shape)} {cur.dtype}, got {val.shape} {val.dtype}")
         var.set_value(jnp.asarray(val))  # float32 / int: exact
     nnx.update(jax_model, state)
-    from pmjax.packing import refresh_transposed
+    from pmjax.fast import refresh
 
-    refresh_transposed(jax_model)   # the (out, in) kernel copies of llm.pack_tokens
+    refresh(jax_model)   # the fast paths' copies derived from the kernels
     return torch_only
 
 
