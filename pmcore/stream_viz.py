@@ -11,6 +11,7 @@ focal track's position at the first prediction; the view follows the focal track
 
 from __future__ import annotations
 
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -28,6 +29,7 @@ __all__ = ["animate_stream", "draw_step", "check_format"]
 _TYPE_COLORS = ("tab:blue", "tab:green", "tab:orange", "tab:gray")  # combined types 0..3
 _TYPE_NAMES = ("vehicle / bus", "pedestrian", "cyclist / motorcyclist", "other")
 _MODE = "tab:purple"
+_TITLE_CHARS = 100   # characters per title line at fontsize 8 on the 7.2-inch figure
 
 
 def _legend(ax, with_baseline: bool) -> None:
@@ -124,7 +126,9 @@ def draw_step(ax, i: int, ctx: dict) -> None:
             if "memoryless" in rec:
                 b = rec["memoryless"]["errors"]
                 sub += f"  (without memory: {b['minADE']:.2f} / {b['minFDE']:.2f} m)"
-    ax.set_title(f"{head}   {ctx['title']}\n{sub}", fontsize=8, loc="left")
+    lines = [head] + textwrap.wrap(ctx["title"], _TITLE_CHARS)
+    lines += [w for part in sub.split("\n") for w in textwrap.wrap(part, _TITLE_CHARS)]
+    ax.set_title("\n".join(lines), fontsize=8, loc="left")
     _legend(ax, any("memoryless" in r for r in ctx["records"]))
 
 
@@ -140,7 +144,8 @@ def animate_stream(out: Path, fmt: str, obs, step, meta: dict, lanes: np.ndarray
                    records: list[dict], cfg, extent: float = 60.0, anim_step: int = 1,
                    title: str = "") -> dict:
     """Writes <out>/stream.<fmt> (every `anim_step`-th step, at 10 / anim_step fps) and
-    <out>/stream_last.png (the step of the last prediction); returns {name: path}."""
+    <out>/stream_last.png (the last prediction scored against the ground truth, or the last
+    prediction when none is); returns {name: path}."""
     from matplotlib.animation import FFMpegWriter, FuncAnimation, PillowWriter
 
     from pmcore.replay import focal_truth
@@ -160,7 +165,7 @@ def animate_stream(out: Path, fmt: str, obs, step, meta: dict, lanes: np.ndarray
     fig, ax = plt.subplots(figsize=(7.2, 7.2), dpi=100)
     paths = {}
     try:
-        fig.subplots_adjust(left=0.1, right=0.97, bottom=0.07, top=0.9)
+        fig.subplots_adjust(left=0.1, right=0.97, bottom=0.07, top=0.86)
         steps = list(range(0, meta["steps"], anim_step))
         fps = max(1.0, 1.0 / (cfg.step_seconds * anim_step))
         check_format(fmt)
@@ -169,7 +174,8 @@ def animate_stream(out: Path, fmt: str, obs, step, meta: dict, lanes: np.ndarray
         anim = FuncAnimation(fig, lambda i: draw_step(ax, i, ctx), frames=steps, blit=False)
         anim.save(path, writer=writer)
         paths["animation"] = str(path)
-        draw_step(ax, records[-1]["step"], ctx)
+        scored = [r for r in records if "errors" in r]
+        draw_step(ax, (scored or records)[-1]["step"], ctx)
         png = Path(out) / "stream_last.png"
         fig.savefig(png)
         paths["last_frame"] = str(png)
