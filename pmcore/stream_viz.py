@@ -41,7 +41,9 @@ def _legend(ax, with_baseline: bool) -> None:
     if with_baseline:
         h.append(Line2D([], [], color="0.45", lw=1, ls="--", label="without memory (top mode)"))
     h.append(Line2D([], [], color="0.8", lw=1, label="lane centreline"))
-    ax.legend(handles=h, loc="upper left", fontsize=6.5, framealpha=0.85)
+    # Below the axes: inside, it hid whatever trajectory ran through its corner.
+    ax.legend(handles=h, loc="upper center", bbox_to_anchor=(0.5, -0.07), ncol=4, fontsize=6.5,
+              frameon=False)
 
 
 def draw_step(ax, i: int, ctx: dict) -> None:
@@ -162,10 +164,10 @@ def animate_stream(out: Path, fmt: str, obs, step, meta: dict, lanes: np.ndarray
            "truth": {r["step"]: focal_truth(obs, step, focal, r["step"], cfg.future_steps)
                      for r in records},
            "last_centre": np.zeros(2)}
-    fig, ax = plt.subplots(figsize=(7.2, 7.2), dpi=100)
+    fig, ax = plt.subplots(figsize=(7.2, 7.8), dpi=100)
     paths = {}
     try:
-        fig.subplots_adjust(left=0.1, right=0.97, bottom=0.07, top=0.86)
+        fig.subplots_adjust(left=0.1, right=0.97, bottom=0.15, top=0.86)
         steps = list(range(0, meta["steps"], anim_step))
         fps = max(1.0, 1.0 / (cfg.step_seconds * anim_step))
         check_format(fmt)
