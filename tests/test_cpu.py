@@ -14,7 +14,7 @@ import pytest
 
 from parity import bench as parb
 from pmbench import timing as tm
-from pmcore import cpu
+from pmbench import cpu
 
 SPR = ("processor\t: 0\nvendor_id\t: GenuineIntel\nmodel name\t: Intel(R) Xeon(R) Processor\n"
        "flags\t\t: fpu sse2 avx avx2 fma avx512f avx512bw avx512_bf16 avx512_fp16 amx_bf16 "

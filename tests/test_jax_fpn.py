@@ -14,7 +14,7 @@ def _full_fpn(enc, x):
     x = enc.embed(x)
     outs = []
     for level, norm in zip(enc.levels, enc.norms):
-        xo, x = level(x)
+        x, xo = level(x)
         outs.append(norm(xo))
     lat = [conv(o) for conv, o in zip(enc.lateral_convs, outs)]
     for i in range(len(lat) - 1, 0, -1):

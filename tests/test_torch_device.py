@@ -94,8 +94,8 @@ def test_cli_sets_passive_waits_before_torch_loads():
     code = textwrap.dedent("""
         import os, sys
         from pmtorch import cli
-        cli.COMMANDS["train"] = lambda args: print(os.environ.get("OMP_WAIT_POLICY"),
-                                                   args.threads_note) or 0
+        cli._cmd_train = lambda args, cfg: print(os.environ.get("OMP_WAIT_POLICY"),
+                                                 args.threads_note) or 0
         sys.exit(cli.main(["train", "--config", "tiny", "--synthetic", "1", "--out", "x"]))
     """)
     env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "OMP_NUM_THREADS")}
