@@ -111,6 +111,7 @@ class TorchLoader:
     def _open(self, g0: int) -> None:
         """One DataLoader from record g0 to the end of the run: its workers live across
         epochs (a DataLoader per epoch would start them again every epoch)."""
+        import torch
         import torch.utils.data as tud
 
         self.close()
@@ -119,9 +120,13 @@ class TorchLoader:
         # here (AMD EPYC Zen 3, 2 vCPU, shared), spawned ones as fast as Grain's
         kw = {"prefetch_factor": self.prefetch, "multiprocessing_context": "spawn"} \
             if self.num_workers > 0 else {}
+        # its own generator: creating the iterator draws the workers' base seed, which from
+        # torch's default generator would shift the dropout masks of a run resumed mid-epoch
+        # (the checkpoint's RNG state is restored before the loader opens again)
+        gen = torch.Generator().manual_seed(self.batches.seed)
         loader = tud.DataLoader(_Records(self.batches), batch_size=None,
                                 sampler=RunSampler(g0, stop), num_workers=self.num_workers,
-                                collate_fn=_keep, **kw)
+                                collate_fn=_keep, generator=gen, **kw)
         self._it, self._next = iter(loader), g0
 
     def close(self) -> None:
