@@ -77,7 +77,19 @@ def _assert_pass(rows, cfg, train: bool):
 
 # jax2torch converts through the same parity.naming table in reverse (bit-exact round trips:
 # tests/test_parity_presets.py): in CI for tiny, for the other presets a re-proof (heavy).
-CASES = [(p, d) if p == "tiny" or d == "torch2jax" else pytest.param(p, d, marks=pytest.mark.heavy)
+# torch2jax with the train step runs in CI for tiny and pangumotion only: the other presets
+# that train here have tiny's module tree (or one frame of it), so their train steps re-prove
+# the same code at about a minute each on 2 cores (heavy); eval-only presets all run.
+_TRAIN_IN_CI = ("tiny", "pangumotion")
+
+
+def _in_ci(preset: str, direction: str) -> bool:
+    if preset == "tiny":
+        return True
+    return direction == "torch2jax" and (preset in _TRAIN_IN_CI or not train_in_ci(preset))
+
+
+CASES = [(p, d) if _in_ci(p, d) else pytest.param(p, d, marks=pytest.mark.heavy)
          for p in PRESETS for d in DIRECTIONS]
 
 
