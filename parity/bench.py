@@ -1,4 +1,4 @@
-"""`parity bench`: both twins' benchmarks in one process tree, side by side, with issue 6's ratios.
+"""`parity bench`: both twins' benchmarks in one process tree, side by side, with the goal ratios.
 
     parity bench --config NAME --batch B --steps N [--data DIR | --synthetic N] [--set k=v ...]
                  [--twins jax,torch] [--llm config|both] [--baseline NAME] [--json [FILE]]

@@ -163,7 +163,7 @@ def make_subscenes(scenario: dict, cfg: DataConfig) -> dict:
 def load_scenario_npz(path: str | Path) -> dict:
     """Reads one preprocessed scenario (.npz, no pickle) into a dict of arrays."""
     try:
-        from .preprocess import load_npz  # the data-ingest helper's reader, when present
+        from .preprocess import load_npz  # the preprocessed .npz reader
     except ImportError:
         load_npz = None
     if load_npz is not None:

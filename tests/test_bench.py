@@ -182,7 +182,7 @@ def test_anchor_batch_matches_anchors_md():
     assert b["x_key_valid"].shape == (3, 8, 32) and b["lane_key_valid"].shape == (3, 8, 80)
 
 
-# ------------------------------------------------------------------ packed block helpers
+# ------------------------------------------------------------------ packed block utilities
 def _valid(cfg):
     w = bb.wide_batch(cfg, 4)                        # widely different sizes: much padding
     return np.concatenate([w["x_key_valid"][1], w["lane_key_valid"][1]], 1)

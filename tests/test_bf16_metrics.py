@@ -1,4 +1,4 @@
-"""bfloat16 against float32 LLM compute on a trained tiny model (issue 6 "Shown by").
+"""bfloat16 against float32 LLM compute on a trained tiny model.
 
 The tiny preset is trained for 24 steps (pmtorch, float32, the parity default) on 8 synthetic
 scenes, then evaluated on 16 held-out synthetic scenes (another seed, split val) with

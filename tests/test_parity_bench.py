@@ -1,4 +1,4 @@
-"""`parity bench` (issue 6): both twins' benches as child processes, merged side by side.
+"""`parity bench`: both twins' benches as child processes, merged side by side.
 
 The end-to-end test runs `parity bench` once on a narrow tiny model in quick mode and checks
 the merged report: every pmbench.report.BENCH_KEYS key present and positive for both twins, and
