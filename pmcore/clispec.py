@@ -176,3 +176,61 @@ def echo_for(args, main: bool = True):
     if getattr(args, "quiet", False) or not main:
         return lambda *a, **k: None
     return print
+
+
+# What train, eval and predict do with their results, the same in both twins: the files they
+# write, the table they print and the --json report.
+
+def write_final_metrics(out: Path, res: dict) -> dict:
+    """`fit`'s last validation row as <out>/metrics.json (pmcore.rundata.METRICS_NAME)."""
+    from pmcore.rundata import METRICS_NAME
+    from pmcore.rundir import write_atomic
+
+    final = {k: v for k, v in res["history"][-1].items() if k not in ("step", "epoch", "split")}
+    write_atomic(out / METRICS_NAME, json.dumps(final, indent=1) + "\n")
+    return final
+
+
+def report_train(prog: str, args, out: Path, res: dict, final: dict, val_scenes: int,
+                 counts: dict, plots, device: str, world: int) -> int:
+    """The final validation table and the train --json report."""
+    from pmcore.rundata import LOG_NAME, METRICS_NAME, metrics_table
+
+    print(metrics_table(f"{prog} train: validation metrics after step {res['step']} "
+                        f"({val_scenes} val scenes; {out / METRICS_NAME})", final))
+    emit_json(args, {"command": "train", "device": device, "world": world,
+                     "steps": res["step"], "best_checkpoint": res["best"],
+                     "last_checkpoint": str(out / "checkpoints" / "last"), "metrics": final,
+                     "history": res["history"], "params": counts, "plots": plots,
+                     "log": str(out / LOG_NAME)})
+    return 0
+
+
+def write_eval(out: Path, split: str, metrics: dict) -> Path:
+    """eval's metrics as <out>/eval_<split>.json."""
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / f"eval_{split}.json"
+    path.write_text(json.dumps(metrics, indent=1) + "\n")
+    return path
+
+
+def report_eval(prog: str, args, path: Path, metrics: dict, scenes: int, plots,
+                device: str) -> int:
+    """eval's table and --json report."""
+    from pmcore.rundata import metrics_table
+
+    print(metrics_table(f"{prog} eval: {args.split} metrics ({scenes} scenes; {path})", metrics))
+    emit_json(args, {"command": "eval", "split": args.split, "scenes": scenes,
+                     "metrics": metrics, "plots": plots, "device": device})
+    return 0
+
+
+def report_predict(prog: str, args, predictions: dict, out: Path, device: str) -> int:
+    """predict's AV2 submission parquet (pmcore.submission), its line and --json report."""
+    from pmcore.submission import SUBMISSION_NAME, write_submission
+
+    path = write_submission(predictions, out / SUBMISSION_NAME)
+    print(f"{prog} predict: wrote {len(predictions)} scenario predictions to {path}")
+    emit_json(args, {"command": "predict", "split": args.split, "scenes": len(predictions),
+                     "submission": str(path), "device": device})
+    return 0

@@ -16,7 +16,9 @@ import json
 import sys
 from pathlib import Path
 
-from pmcore.clispec import build_parser as _build, echo_for, emit_json, missing_ckpt
+from pmcore.clispec import (build_parser as _build, echo_for, emit_json, missing_ckpt,
+                            report_eval, report_predict, report_train, write_eval,
+                            write_final_metrics)
 from pmcore.envhelp import environment_help
 from pmcore.errors import cli_main
 
@@ -130,8 +132,7 @@ def _restored(args, cfg, info):
 
 def _cmd_train(args, cfg, info) -> int:
     from pmcore.config import config_to_dict
-    from pmcore.rundata import (CONFIG_NAME, LOG_NAME, METRICS_NAME, RUN_MARKERS, RUN_OUTPUTS,
-                                metrics_table, split_dataset)
+    from pmcore.rundata import CONFIG_NAME, RUN_MARKERS, RUN_OUTPUTS, split_dataset
     from pmcore.rundir import claim_run_dir, write_atomic
     from pmjax.info import param_counts
     from pmjax.model import build_model
@@ -161,16 +162,9 @@ def _cmd_train(args, cfg, info) -> int:
     plots = _plots(model, val_loader, out, cfg.eval.plot_scenes, info)  # collective
     if not info.main:
         return 0
-    final = {k: v for k, v in res["history"][-1].items() if k not in ("step", "epoch", "split")}
-    write_atomic(out / METRICS_NAME, json.dumps(final, indent=1) + "\n")
-    print(metrics_table(f"pmjax train: validation metrics after step {res['step']} "
-                        f"({len(val_ds)} val scenes; {out / METRICS_NAME})", final))
-    emit_json(args, {"command": "train", "device": info.message, "world": info.world,
-                     "steps": res["step"], "best_checkpoint": res["best"],
-                     "last_checkpoint": str(out / "checkpoints" / "last"), "metrics": final,
-                     "history": res["history"], "params": counts, "plots": plots,
-                     "log": str(out / LOG_NAME)})
-    return 0
+    final = write_final_metrics(out, res)
+    return report_train("pmjax", args, out, res, final, len(val_ds), counts, plots, info.message,
+                        info.world)
 
 
 def _restored_split(args, cfg, info):
@@ -183,35 +177,25 @@ def _restored_split(args, cfg, info):
 
 
 def _cmd_eval(args, cfg, info) -> int:
-    from pmcore.rundata import metrics_table
     from pmjax.train import evaluate
 
     out, model, ds = _restored_split(args, cfg, info)
     loader = _loader(ds, cfg, info, False)
     metrics = evaluate(model, loader.epoch(0), cfg, info)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"eval_{args.split}.json"
-    path.write_text(json.dumps(metrics, indent=1) + "\n")
+    path = write_eval(out, args.split, metrics)
     plots = _plots(model, loader, out, cfg.eval.plot_scenes, info)
-    print(metrics_table(f"pmjax eval: {args.split} metrics ({len(ds)} scenes; {path})", metrics))
-    emit_json(args, {"command": "eval", "split": args.split, "scenes": len(ds),
-                     "metrics": metrics, "plots": plots, "device": info.message})
-    return 0
+    return report_eval("pmjax", args, path, metrics, len(ds), plots, info.message)
 
 
 def _cmd_predict(args, cfg, info) -> int:
-    from pmcore.submission import SUBMISSION_NAME, add_predictions, write_submission
+    from pmcore.submission import add_predictions
     from pmjax.train import run_clip
 
     out, model, ds = _restored_split(args, cfg, info)
     predictions: dict = {}
     for batch in _loader(ds, cfg, info, False).epoch(0):
         add_predictions(predictions, batch, run_clip(model, batch, info.mesh))
-    path = write_submission(predictions, out / SUBMISSION_NAME)
-    print(f"pmjax predict: wrote {len(predictions)} scenario predictions to {path}")
-    emit_json(args, {"command": "predict", "split": args.split, "scenes": len(predictions),
-                     "submission": str(path), "device": info.message})
-    return 0
+    return report_predict("pmjax", args, predictions, out, info.message)
 
 
 def _cmd_info(args, cfg, info=None) -> int:

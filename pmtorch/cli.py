@@ -18,7 +18,9 @@ import sys
 from pathlib import Path
 
 import pmtorch  # noqa: F401  (sets TORCH_DEVICE_BACKEND_AUTOLOAD before torch is imported)
-from pmcore.clispec import build_parser as _build, echo_for, emit_json, missing_ckpt
+from pmcore.clispec import (build_parser as _build, echo_for, emit_json, missing_ckpt,
+                            report_eval, report_predict, report_train, write_eval,
+                            write_final_metrics)
 from pmcore.envhelp import environment_help
 from pmcore.errors import cli_main
 
@@ -147,7 +149,7 @@ def _train_locked(args, cfg, out: Path) -> int:
     import torch
 
     from pmcore.config import config_to_dict
-    from pmcore.rundata import CONFIG_NAME, LOG_NAME, METRICS_NAME, metrics_table, split_dataset
+    from pmcore.rundata import CONFIG_NAME, split_dataset
     from pmcore.rundir import write_atomic
     from pmtorch.data import prepare_data
     from pmtorch.info import param_counts
@@ -177,18 +179,11 @@ def _train_locked(args, cfg, out: Path) -> int:
         torch.distributed.destroy_process_group()
     if res["complete"] or not info.main:
         return 0
-    final = {k: v for k, v in res["history"][-1].items() if k not in ("step", "epoch", "split")}
-    write_atomic(out / METRICS_NAME, json.dumps(final, indent=1) + "\n")
+    final = write_final_metrics(out, res)
     plots = _plots(model, _loader(val_ds, cfg, DistInfo(device=info.device), False), out,
                    cfg.eval.plot_scenes)
-    print(metrics_table(f"pmtorch train: validation metrics after step {res['step']} "
-                        f"({len(val_ds)} val scenes; {out / METRICS_NAME})", final))
-    emit_json(args, {"command": "train", "device": info.message, "world": info.world,
-                     "steps": res["step"], "best_checkpoint": res["best"],
-                     "last_checkpoint": str(out / "checkpoints" / "last"), "metrics": final,
-                     "history": res["history"], "params": counts, "plots": plots,
-                     "log": str(out / LOG_NAME)})
-    return 0
+    return report_train("pmtorch", args, out, res, final, len(val_ds), counts, plots,
+                        info.message, info.world)
 
 
 def _restored_split(args, cfg, info):
@@ -203,36 +198,25 @@ def _restored_split(args, cfg, info):
 
 
 def _cmd_eval(args, cfg, info) -> int:
-    from pmcore.rundata import metrics_table
     from pmtorch.train import evaluate
 
     out, model, ds = _restored_split(args, cfg, info)
     loader = _loader(ds, cfg, info, False)
     metrics = evaluate(model, loader.epoch(0), cfg, info)
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / f"eval_{args.split}.json"
-    path.write_text(json.dumps(metrics, indent=1) + "\n")
+    path = write_eval(out, args.split, metrics)
     plots = _plots(model, loader, out, cfg.eval.plot_scenes)
-    print(metrics_table(f"pmtorch eval: {args.split} metrics ({len(ds)} scenes; {path})",
-                        metrics))
-    emit_json(args, {"command": "eval", "split": args.split, "scenes": len(ds),
-                     "metrics": metrics, "plots": plots, "device": info.message})
-    return 0
+    return report_eval("pmtorch", args, path, metrics, len(ds), plots, info.message)
 
 
 def _cmd_predict(args, cfg, info) -> int:
-    from pmcore.submission import SUBMISSION_NAME, add_predictions, write_submission
+    from pmcore.submission import add_predictions
     from pmtorch.train import run_clip
 
     out, model, ds = _restored_split(args, cfg, info)
     predictions: dict = {}
     for batch in _loader(ds, cfg, info, False).epoch(0):
         add_predictions(predictions, batch, run_clip(model, batch))
-    path = write_submission(predictions, out / SUBMISSION_NAME)
-    print(f"pmtorch predict: wrote {len(predictions)} scenario predictions to {path}")
-    emit_json(args, {"command": "predict", "split": args.split, "scenes": len(predictions),
-                     "submission": str(path), "device": info.message})
-    return 0
+    return report_predict("pmtorch", args, predictions, out, info.message)
 
 
 def _cmd_info(args, cfg, info=None) -> int:
