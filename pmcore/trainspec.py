@@ -154,6 +154,22 @@ class ResumePoint:
         return (f"{prog}: resumed from {source} at step {self.step}, epoch {self.epoch}, "
                 f"batch {self.batch_in_epoch}")
 
+    def settle(self, prog: str, log_path, epochs: int, out, echo) -> bool:
+        """After a restore: the log cut back to this step (pmcore.rundir.truncate_log; no row
+        logged twice), and whether the run has nothing left to train (both said on `echo`)."""
+        from pmcore.rundir import truncate_log
+
+        if log_path is not None:
+            dropped = truncate_log(log_path, self.step)
+            if dropped:
+                echo(f"{prog}: dropped {dropped} log rows after step {self.step} from "
+                     f"{log_path}")
+        if not self.complete(epochs):
+            return False
+        echo(f"{prog}: the run in {out} is complete (epoch {self.epoch} of {epochs}); nothing "
+             "to train")
+        return True
+
 
 def check_finite_eval(step: int, metrics: dict) -> None:
     """NonFiniteError when a validation metric is NaN or infinite: training stops before the

@@ -35,7 +35,6 @@ from pmcore.config import Config
 from pmcore.contract import model_arrays
 from pmcore.errors import check_finite_step as _check_finite_step
 from pmcore.rundata import CURVE_NAME, LOG_NAME, val_summary
-from pmcore.rundir import truncate_log
 from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, eval_due,
                               frames_run, log_due, lr_at_epoch, next_position, train_row,
                               val_row)
@@ -306,14 +305,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir=None, info: DistInfo 
     try:
         if resume is not None:
             point = _resume(trainer, ck, resume, out, train_loader, echo)
-            if log.path is not None:
-                dropped = truncate_log(log.path, point.step)
-                if dropped:
-                    echo(f"pmjax train: dropped {dropped} log rows after step {point.step} "
-                         f"from {log.path}")
-            if point.complete(t.epochs):
-                echo(f"pmjax train: the run in {out} is complete (epoch {point.epoch} of "
-                     f"{t.epochs}); nothing to train")
+            if point.settle("pmjax train", log.path, t.epochs, out, echo):
                 nnx.update(model, nnx.state(trainer.model))
                 return {"step": point.step, "epoch": point.epoch, "history": [], "best": None,
                         "complete": True}

@@ -12,7 +12,6 @@ order (pmcore.batching.shard_indices through BatchLoader(rank=, world=)).
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import time
 from pathlib import Path
@@ -26,7 +25,6 @@ from pmcore.contract import model_arrays
 from pmcore.errors import check_finite_step
 from pmcore.metrics import MetricAccumulator, forecast_metric_values
 from pmcore.rundata import LOG_NAME, val_summary
-from pmcore.rundir import truncate_log
 from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, eval_due,
                               frames_run, log_due, lr_at_epoch, next_position, streams_on,
                               train_row, val_row)
@@ -252,14 +250,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
         else:
             echo(f"pmtorch train: --resume: no checkpoint in {out / 'checkpoints'}; starting "
                  "at step 0")
-        if log.path is not None:
-            dropped = truncate_log(log.path, point.step)
-            if dropped:
-                echo(f"pmtorch train: dropped {dropped} log rows after step {point.step} from "
-                     f"{log.path}")
-        if point.complete(tc.epochs):
-            echo(f"pmtorch train: the run in {out} is complete (epoch {point.epoch} of "
-                 f"{tc.epochs}); nothing to train")
+        if point.settle("pmtorch train", log.path, tc.epochs, out, echo):
             return {"step": point.step, "epoch": point.epoch, "history": [], "best": None,
                     "complete": True}
 
