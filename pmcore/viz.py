@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["batch_item", "plot_scene", "plot_learning_curve", "FIGSIZE", "DPI"]
+__all__ = ["batch_item", "plot_scene", "plot_batch_scene", "plot_learning_curve", "FIGSIZE", "DPI"]
 
 FIGSIZE = (6.0, 6.0)
 DPI = 100
@@ -133,6 +133,17 @@ def _read_jsonl(path: Path) -> list[dict]:
 def _split_of(row: dict) -> str:
     """"train" or "val": the row's "split" (logs without it: rows with "loss" are train)."""
     return str(row.get("split") or ("train" if "loss" in row else "val"))
+
+
+def plot_batch_scene(batch: dict, outputs: dict, b: int, out) -> str:
+    """Scene b of a batch with the model's modes and probabilities (outputs of a clip's last
+    frame, numpy) as <out>/plots/scene_<scenario id>.png; returns the path."""
+    from pmcore.metrics import softmax
+
+    sid = str(batch["scenario_id"][b])
+    return str(plot_scene(batch_item(batch, b), outputs["y_hat"][b],
+                          softmax(outputs["pi"][b:b + 1])[0],
+                          path=Path(out) / "plots" / f"scene_{sid}.png"))
 
 
 def plot_learning_curve(jsonl_path: str | Path, png_path: str | Path,

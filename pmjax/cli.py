@@ -79,8 +79,7 @@ def _loader(ds, cfg, info, train: bool):
 
 
 def _plots(model, loader, out: Path, n: int, info) -> list[str]:
-    from pmcore.metrics import softmax
-    from pmcore.viz import batch_item, plot_scene
+    from pmcore.viz import plot_batch_scene
     from pmjax.train import run_clip
 
     paths: list[str] = []
@@ -94,10 +93,7 @@ def _plots(model, loader, out: Path, n: int, info) -> list[str]:
                 if len(paths) >= n:
                     return []
                 continue
-            sid = str(batch["scenario_id"][b])
-            paths.append(str(plot_scene(batch_item(batch, b), o["y_hat"][b],
-                                        softmax(o["pi"][b:b + 1])[0],
-                                        path=out / "plots" / f"scene_{sid}.png")))
+            paths.append(plot_batch_scene(batch, o, b, out))
             if len(paths) >= n:
                 return paths
     return paths

@@ -110,8 +110,7 @@ def _loader(ds, cfg, info, train: bool):
 
 
 def _plots(model, loader, out: Path, n: int) -> list[str]:
-    from pmcore.metrics import softmax
-    from pmcore.viz import batch_item, plot_scene
+    from pmcore.viz import plot_batch_scene
     from pmtorch.train import run_clip
 
     paths: list[str] = []
@@ -120,10 +119,7 @@ def _plots(model, loader, out: Path, n: int) -> list[str]:
     for batch in loader.epoch(0):
         o = run_clip(model, batch)
         for b in range(o["y_hat"].shape[0]):
-            sid = str(batch["scenario_id"][b])
-            paths.append(str(plot_scene(batch_item(batch, b), o["y_hat"][b],
-                                        softmax(o["pi"][b:b + 1])[0],
-                                        path=out / "plots" / f"scene_{sid}.png")))
+            paths.append(plot_batch_scene(batch, o, b, out))
             if len(paths) >= n:
                 return paths
     return paths
