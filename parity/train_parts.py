@@ -85,23 +85,29 @@ def _grads_by_torch_key(table, flat):
     return out
 
 
-_UPDATE = None
+def _optimizer_update(opt, model, grads, cfg) -> None:
+    """`opt.update(model, grads)` as one jitted program, shared through pmjax.programs (key
+    "optimizer_update", the model graph and cfg). Run eagerly, optax's clip and AdamW dispatch
+    one small XLA program per operation and parameter shape: 692 compiles and ~23 s on the first
+    preset checked (2 CPUs), against one compile of the whole update (the optimizer step of
+    pmjax's own train step is jitted the same way)."""
+    import functools
 
+    import jax
+    from flax import nnx
 
-def _optimizer_update():
-    """`opt.update(model, grads)` as one jitted program, shared like `_value_and_grad`. Run
-    eagerly, optax's clip and AdamW dispatch one small XLA program per operation and parameter
-    shape: 692 compiles and ~23 s on the first preset checked (2 CPUs), against one compile of
-    the whole update (the optimizer step of pmjax's own train step is jitted the same way)."""
-    global _UPDATE
-    if _UPDATE is None:
-        from flax import nnx
+    from pmjax.programs import PROGRAMS
 
-        @nnx.jit
-        def update(opt, model, grads):
-            opt.update(model, grads)
-        _UPDATE = update
-    return _UPDATE
+    graph, state = nnx.split((opt, model))
+
+    def build():
+        def update(graph, state, grads):
+            o, m = nnx.merge(graph, state)
+            o.update(m, grads)
+            return nnx.state((o, m))
+        return jax.jit(functools.partial(update, graph))
+    program = PROGRAMS.get(("optimizer_update", nnx.graphdef(model), cfg), build)
+    nnx.update((opt, model), program(state, grads))
 
 
 def _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row):
@@ -128,7 +134,7 @@ def _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row):
     clip_gradients(t.parameters(), cfg.train.grad_clip)
     opt.step()
     jo = jopt.make_optimizer(j, cfg, 1)  # clip -> AdamW, step 0 = epoch 0
-    _optimizer_update()(jo, j, grads_state)
+    _optimizer_update(jo, j, grads_state, cfg)
     flat = {tuple(p): v for p, v in nnx.to_flat_state(nnx.state(j))}
     rows = []
     with torch.no_grad():

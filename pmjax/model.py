@@ -6,8 +6,6 @@ D = model.embed_dim, S = N + M tokens, H = llm.hidden_size.
 
 from __future__ import annotations
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -238,13 +236,17 @@ def build_model(cfg: Config, llm_tensors: dict | None = None, seed: int = 0) -> 
     return model
 
 
-@functools.lru_cache(maxsize=16)
 def _forecast_steps(graphdef):
-    """(first, next) jitted for a model graph: cached, so that every Forecaster of the same graph
-    (one per stream, or one per checkpoint of a run) reuses one compilation per frame shape."""
-    first = jax.jit(lambda s, f: nnx.merge(graphdef, s)(f, None))
-    nxt = jax.jit(lambda s, f, m: nnx.merge(graphdef, s)(f, m))
-    return first, nxt
+    """(first, next) jitted for a model graph, shared through pmjax.programs (key "forecast"):
+    every Forecaster of the same graph (one per stream, or one per checkpoint of a run) reuses
+    one compilation per frame shape."""
+    from pmjax.programs import PROGRAMS
+
+    def build():
+        first = jax.jit(lambda s, f: nnx.merge(graphdef, s)(f, None))
+        nxt = jax.jit(lambda s, f, m: nnx.merge(graphdef, s)(f, m))
+        return first, nxt
+    return PROGRAMS.get(("forecast", graphdef), build)
 
 
 class Forecaster:

@@ -8,7 +8,6 @@ nnx.Param, so `nnx.Optimizer(model, tx, wrt=nnx.Param)` holds no state for them.
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
@@ -61,12 +60,10 @@ def clip_by_global_norm_torch(max_norm: float) -> optax.GradientTransformation:
     return optax.GradientTransformation(init, update)
 
 
-@functools.lru_cache(maxsize=32)
 def make_tx(cfg: Config, steps_per_epoch: int) -> optax.GradientTransformation:
-    """clip(grad_clip) -> AdamW(lr of epoch = step // steps_per_epoch, masked decay).
-
-    Cached: the same (cfg, steps_per_epoch) gives the same object, so optimizers of equal
-    models have equal graph definitions and share one compiled train step."""
+    """clip(grad_clip) -> AdamW(lr of epoch = step // steps_per_epoch, masked decay). A new
+    transformation per call (equal values, other function objects); the jitted train step is
+    shared by key, pmjax.programs."""
     t = cfg.train
     spe = max(int(steps_per_epoch), 1)
 

@@ -40,6 +40,7 @@ from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_ev
                               val_row)
 from pmjax.loss import clip_loss, has_streams
 from pmjax.optim import make_optimizer
+from pmjax.programs import PROGRAMS, Programs
 
 __all__ = ["DistInfo", "init_distributed", "Trainer", "make_mesh", "shard_batch", "replicate",
            "device_metrics", "run_clip", "evaluate", "fit", "check_finite_eval"]
@@ -134,13 +135,17 @@ def _train_step(graphdef, cfg: Config, state, batch, rng):
     return nnx.state((model, opt)), metrics
 
 
-@functools.lru_cache(maxsize=16)
-def compiled_steps(graphdef, cfg: Config, mesh: Mesh | None):
-    """The train step jitted for a graph and config; cached so that every Trainer of the same
-    model reuses one compilation."""
-    rep = NamedSharding(mesh, P()) if mesh is not None else None
-    kw = {"out_shardings": (rep, rep)} if rep is not None else {}
-    return jax.jit(functools.partial(_train_step, graphdef, cfg), donate_argnums=0, **kw)
+def compiled_steps(model_graph, opt_graph, cfg: Config, steps_per_epoch: int,
+                   mesh: Mesh | None, programs: Programs = PROGRAMS):
+    """The train step jitted for a model graph, config, epoch length and mesh, shared through
+    `programs` (pmjax.programs) by every Trainer with that key; `opt_graph` (the graph of the
+    (model, optimizer) pair the first such Trainer holds) is what the program merges states
+    with."""
+    def build():
+        rep = NamedSharding(mesh, P()) if mesh is not None else None
+        kw = {"out_shardings": (rep, rep)} if rep is not None else {}
+        return jax.jit(functools.partial(_train_step, opt_graph, cfg), donate_argnums=0, **kw)
+    return programs.get(("train_step", model_graph, cfg, int(steps_per_epoch), mesh), build)
 
 
 def _eval_clip(graphdef, state, batch):
@@ -157,11 +162,13 @@ def _eval_clip(graphdef, state, batch):
     return {"y_hat": out["y_hat"], "pi": out["pi"], "loss": loss}
 
 
-@functools.lru_cache(maxsize=16)
 def _eval_program(graphdef, mesh: Mesh | None):
-    rep = NamedSharding(mesh, P()) if mesh is not None else None
-    return jax.jit(functools.partial(_eval_clip, graphdef),
-                   **({"out_shardings": rep} if rep is not None else {}))
+    """The jitted eval clip of a model graph on a mesh (pmjax.programs key "eval_clip")."""
+    def build():
+        rep = NamedSharding(mesh, P()) if mesh is not None else None
+        return jax.jit(functools.partial(_eval_clip, graphdef),
+                       **({"out_shardings": rep} if rep is not None else {}))
+    return PROGRAMS.get(("eval_clip", graphdef, mesh), build)
 
 
 def _eval_fn(model, mesh: Mesh | None):
@@ -185,16 +192,19 @@ class Trainer:
     """Holds the graph definition, the state and the jitted train step of one run (fit's
     steps; evaluation runs on `trainer.model` through `evaluate` / `run_clip`).
 
-    `train_step(state, batch, rng) -> (state, metrics)` is a pure jitted function; `step` is a
-    convenience that shards the NumPy batch.
+    `train_step(state, batch, rng) -> (state, metrics)` is a pure jitted function, shared by
+    every Trainer of an equal model, config, epoch length and mesh through `programs`
+    (pmjax.programs); `step` is a convenience that shards the NumPy batch.
     """
 
-    def __init__(self, model, cfg: Config, steps_per_epoch: int, mesh: Mesh | None = None):
+    def __init__(self, model, cfg: Config, steps_per_epoch: int, mesh: Mesh | None = None,
+                 programs: Programs = PROGRAMS):
         self.cfg, self.mesh = cfg, mesh
         opt = make_optimizer(model, cfg, steps_per_epoch)
         self.graphdef, state = nnx.split((model, opt))
         self.state = replicate(state, mesh)
-        self.train_step = compiled_steps(self.graphdef, cfg, mesh)
+        self.train_step = compiled_steps(nnx.graphdef(model), self.graphdef, cfg,
+                                         steps_per_epoch, mesh, programs)
 
     # conveniences ---------------------------------------------------------------------
     def step(self, batch: dict, rng) -> dict:
