@@ -12,6 +12,10 @@ TRAIN_ROW in that order (written at step 1, every `train.log_every` steps and at
 last batch); a validation row is ("step", "epoch", "split": "val", the metrics of
 pmcore.metrics and "val_loss").
 
+The epoch loop (`run_epochs`) is written once here: both twins' `fit` hand it their train step,
+their validation and their checkpoint writer as functions; `finish_log` plots the learning
+curve after it.
+
 Resume: a checkpoint's metadata holds a ResumePoint (step, epoch, batch_in_epoch: the next
 batch to train) with the data seed and the world size; `ResumePoint.meta` is the one place that
 writes these keys and `ResumePoint.from_meta` the one that reads them.
@@ -22,12 +26,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 from pathlib import Path
 
 __all__ = ["LOSS_PARTS", "FRAME_KEYS", "TRAIN_METRICS", "TRAIN_ROW", "streams_on",
            "frames_trained", "frames_run", "warmup_epochs", "lr_at_epoch", "JsonlLog",
            "train_row", "val_row", "log_due", "eval_due", "ResumePoint", "next_position",
-           "check_finite_eval"]
+           "check_finite_eval", "run_epochs", "finish_log"]
 
 LOSS_PARTS = ("reg_loss", "cls_loss", "others_reg_loss")
 FRAME_KEYS = ("loss", *LOSS_PARTS)   # one trained frame's losses (aux["frames"] of clip_loss)
@@ -154,6 +159,11 @@ class ResumePoint:
         return (f"{prog}: resumed from {source} at step {self.step}, epoch {self.epoch}, "
                 f"batch {self.batch_in_epoch}")
 
+    def finished(self) -> dict:
+        """fit's result for a restored run with nothing left to train."""
+        return {"step": self.step, "epoch": self.epoch, "history": [], "best": None,
+                "complete": True}
+
     def settle(self, prog: str, log_path, epochs: int, out, echo) -> bool:
         """After a restore: the log cut back to this step (pmcore.rundir.truncate_log; no row
         logged twice), and whether the run has nothing left to train (both said on `echo`)."""
@@ -181,3 +191,105 @@ def check_finite_eval(step: int, metrics: dict) -> None:
     if bad:
         raise NonFiniteError(f"validation after train step {step}: non-finite {bad}; training "
                              "stops here and no best checkpoint holds this step")
+
+
+class _Bar:
+    """A tqdm bar over an epoch's batches (started at `skip`), or nothing when `show` is off."""
+
+    def __init__(self, n: int, skip: int, epoch: int, show: bool):
+        self.bar = None
+        if show:
+            from tqdm import tqdm
+            self.bar = tqdm(total=n, initial=skip, desc=f"epoch {epoch}", leave=False)
+
+    def step(self, metrics: dict) -> None:
+        if self.bar is not None:
+            self.bar.update(1)
+            self.bar.set_postfix(loss=f"{float(metrics['loss']):.3f}",
+                                 ade=f"{float(metrics['minADE6']):.2f}")
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_epochs(prog: str, cfg, train_loader, val_loader, point: ResumePoint, log: JsonlLog, *,
+               step, evaluate, save, set_lr=None, first_step_note: str | None = None,
+               progress: bool = True, main: bool = True, echo=print) -> dict:
+    """Both twins' epoch loop, from `point` to train.epochs (or train.max_steps).
+
+    step(batch) -> the train step's host metrics (TRAIN_METRICS; floats or NumPy scalars);
+    evaluate() -> the validation metrics of the model as it is; save(point, metrics=None)
+    checkpoints the model at `point` (with metrics: a best-k candidate); set_lr(lr), when given,
+    is called with each epoch's rate (a twin whose schedule is not traced in its optimizer).
+    first_step_note is echoed once, before the first step runs. `train_loader`: `len` batches
+    per epoch and `.epoch(e, skip)` (pmcore.loader); `val_loader`: `.epoch(0)`, or None.
+
+    Per step: the step count, the non-finite check (pmcore.errors.check_finite_step), a train
+    row when log_due, a checkpoint every train.ckpt_every_steps. Per epoch: validation when
+    eval_due (checked finite, logged, echoed as pmcore.rundata.val_summary, offered as a best
+    checkpoint), then the epoch-end checkpoint. The progress bar shows on the first process
+    (`main`) only. Returns {"step", "epoch", "history": [val rows], "complete": False}.
+    """
+    from pmcore.errors import check_finite_step
+    from pmcore.rundata import val_summary
+
+    t = cfg.train
+    n = len(train_loader)
+    count, history, done, epoch = point.step, [], False, point.epoch
+    for epoch in range(point.epoch, t.epochs):
+        lr = lr_at_epoch(t, epoch)
+        if set_lr is not None:
+            set_lr(lr)
+        skip = point.batch_in_epoch if epoch == point.epoch else 0  # loader.epoch's start
+        bar = _Bar(n, skip, epoch, progress and main)
+        t0 = time.perf_counter()
+        pos = skip
+        for pos, batch in enumerate(train_loader.epoch(epoch, skip), start=skip + 1):
+            if first_step_note is not None:
+                echo(first_step_note)
+                first_step_note = None
+            metrics = step(batch)
+            count += 1
+            check_finite_step(count, {k: float(metrics[k]) for k in ("loss", "grad_norm")
+                                      if k in metrics}, batch)
+            bar.step(metrics)
+            if log_due(count, pos, n, t.log_every):
+                log.write(train_row(count, epoch, lr, metrics, time.perf_counter() - t0))
+            if t.ckpt_every_steps and count % t.ckpt_every_steps == 0:
+                save(ResumePoint(count, *next_position(epoch, pos, n)))
+            if t.max_steps and count >= t.max_steps:
+                done = True
+                break
+        bar.close()
+        after = ResumePoint(count, *next_position(epoch, pos if done else n, n))
+        if val_loader is not None and eval_due(epoch, done or epoch == t.epochs - 1,
+                                               t.eval_every_epochs):
+            metrics = evaluate()
+            check_finite_eval(count, metrics)
+            row = val_row(count, epoch, metrics)
+            history.append(row)
+            log.write(row)
+            echo(val_summary(prog, count, epoch, metrics))
+            save(after, metrics)
+        save(after)
+        if done:
+            break
+    return {"step": count, "epoch": epoch, "history": history, "complete": False}
+
+
+def finish_log(prog: str, log: JsonlLog, out, cfg, echo=print) -> None:
+    """After the loop: the learning curve of the log (pmcore.rundata.CURVE_NAME in `out`),
+    titled with the run folder, the twin (`prog`'s first word) and the preset; a log that
+    cannot be plotted is said on `echo`. Nothing without a log (no `out`, not process 0)."""
+    from pmcore.rundata import CURVE_NAME
+    from pmcore.viz import plot_learning_curve
+
+    if out is None or log.path is None or not log.path.exists():
+        return
+    out = Path(out)
+    try:
+        plot_learning_curve(log.path, out / CURVE_NAME, title=f"{out.resolve().name}: "
+                            f"learning curve ({prog.split()[0]}, {cfg.name})")
+    except ValueError as e:
+        echo(f"{prog}: no learning curve: {e}")

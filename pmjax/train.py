@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import os
-import time
 from pathlib import Path
 
 import jax
@@ -34,10 +33,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from pmcore.config import Config
 from pmcore.contract import model_arrays
 from pmcore.errors import check_finite_step as _check_finite_step
-from pmcore.rundata import CURVE_NAME, LOG_NAME, val_summary
-from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, eval_due,
-                              frames_run, log_due, lr_at_epoch, next_position, train_row,
-                              val_row)
+from pmcore.rundata import LOG_NAME
+from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, finish_log,
+                              frames_run, run_epochs)
 from pmjax.loss import clip_loss, has_streams
 from pmjax.optim import make_optimizer
 from pmjax.programs import PROGRAMS, Programs
@@ -307,42 +305,9 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir=None, info: DistInfo 
     out = Path(out_dir) if out_dir is not None else None
     if not info.main:
         echo = lambda *a, **k: None  # noqa: E731
-    n = len(train_loader)
-    trainer = Trainer(model, cfg, n, mesh=info.mesh)
+    trainer = Trainer(model, cfg, len(train_loader), mesh=info.mesh)
     log = JsonlLog(out / LOG_NAME if out is not None and info.main else None)
     ck = Checkpointer(out / "checkpoints", keep_best=t.keep_best) if out is not None else None
-    point = ResumePoint()
-    try:
-        if resume is not None:
-            point = _resume(trainer, ck, resume, out, train_loader, echo)
-            if point.settle("pmjax train", log.path, t.epochs, out, echo):
-                nnx.update(model, nnx.state(trainer.model))
-                return {"step": point.step, "epoch": point.epoch, "history": [], "best": None,
-                        "complete": True}
-        res = _epochs(trainer, cfg, train_loader, val_loader, ck, log, point, info, progress,
-                      echo)
-    finally:
-        if ck is not None:
-            ck.close()
-    nnx.update(model, nnx.state(trainer.model))
-    if log.path is not None and log.path.exists():
-        from pmcore.viz import plot_learning_curve
-        try:
-            plot_learning_curve(log.path, out / CURVE_NAME, title=f"{out.resolve().name}: "
-                                f"learning curve (pmjax, {cfg.name})")
-        except ValueError as e:
-            echo(f"pmjax train: no learning curve: {e}")
-    res["best"] = None
-    if ck is not None and ck.best.all_steps():
-        res["best"] = str(ck.directory / "best")
-    return res
-
-
-def _epochs(trainer, cfg, train_loader, val_loader, ck, log, point, info, progress, echo):
-    from tqdm import tqdm
-
-    t = cfg.train
-    n = len(train_loader)
     # "rbg" keys: the dropout masks of the train step compile about 3x faster on CPU than with
     # the default threefry (pmjax bench --prng rbg); the stream is still a pure function of the seed.
     rng = jax.random.key(t.seed, impl="rbg")
@@ -353,43 +318,23 @@ def _epochs(trainer, cfg, train_loader, val_loader, ck, log, point, info, progre
             ck.save(trainer, p.epoch, p.batch_in_epoch, metrics=metrics, extra=extra,
                     best=metrics is not None)
 
-    step, history, done, first, epoch = point.step, [], False, True, point.epoch
-    for epoch in range(point.epoch, t.epochs):
-        lr = lr_at_epoch(t, epoch)
-        skip = point.batch_in_epoch if epoch == point.epoch else 0  # loader.epoch's start
-        bar = tqdm(train_loader.epoch(epoch, skip), total=n, initial=skip, desc=f"epoch {epoch}",
-                   disable=not progress or not info.main, leave=False)
-        t0 = time.perf_counter()
-        pos = skip
-        for pos, batch in enumerate(bar, start=skip + 1):
-            if first:
-                echo(COMPILE_NOTE)
-                first = False
-            metrics = trainer.step(batch, rng)
-            step = trainer.step_count
-            check_finite_step(step, metrics, batch)
-            if log_due(step, pos, n, t.log_every):
-                row = train_row(step, epoch, lr, jax.device_get(metrics),
-                                time.perf_counter() - t0)
-                log.write(row)
-                bar.set_postfix(loss=f"{row['loss']:.3f}", ade=f"{row['minADE6']:.2f}")
-            if t.ckpt_every_steps and step % t.ckpt_every_steps == 0:
-                save(ResumePoint(step, *next_position(epoch, pos, n)))
-            if t.max_steps and step >= t.max_steps:
-                done = True
-                break
-        bar.close()
-        after = ResumePoint(step, *next_position(epoch, pos if done else n, n))
-        if val_loader is not None and eval_due(epoch, done or epoch == t.epochs - 1,
-                                               t.eval_every_epochs):
-            metrics = evaluate(trainer.model, val_loader.epoch(0), cfg, info)
-            check_finite_eval(step, metrics)
-            row = val_row(step, epoch, metrics)
-            history.append(row)
-            log.write(row)
-            echo(val_summary("pmjax train", step, epoch, metrics))
-            save(after, metrics)
-        save(after)
-        if done:
-            break
-    return {"step": step, "epoch": epoch, "history": history, "complete": False}
+    point = ResumePoint()
+    try:
+        if resume is not None:
+            point = _resume(trainer, ck, resume, out, train_loader, echo)
+            if point.settle("pmjax train", log.path, t.epochs, out, echo):
+                nnx.update(model, nnx.state(trainer.model))
+                return point.finished()
+        res = run_epochs("pmjax train", cfg, train_loader, val_loader, point, log,
+                         step=lambda batch: jax.device_get(trainer.step(batch, rng)),
+                         evaluate=lambda: evaluate(trainer.model, val_loader.epoch(0), cfg,
+                                                   info),
+                         save=save, first_step_note=COMPILE_NOTE, progress=progress,
+                         main=info.main, echo=echo)
+    finally:
+        if ck is not None:
+            ck.close()
+    nnx.update(model, nnx.state(trainer.model))
+    finish_log("pmjax train", log, out, cfg, echo)
+    res["best"] = str(ck.directory / "best") if ck is not None and ck.best.all_steps() else None
+    return res

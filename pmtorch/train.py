@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import time
 from pathlib import Path
 
 import numpy as np
@@ -22,12 +21,10 @@ import torch.distributed as dist
 from torch import nn
 
 from pmcore.contract import model_arrays
-from pmcore.errors import check_finite_step
 from pmcore.metrics import MetricAccumulator, forecast_metric_values
-from pmcore.rundata import LOG_NAME, val_summary
-from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, eval_due,
-                              frames_run, log_due, lr_at_epoch, next_position, streams_on,
-                              train_row, val_row)
+from pmcore.rundata import LOG_NAME
+from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, finish_log, frames_run,
+                              run_epochs, streams_on)
 
 from .checkpoint import (BestK, CheckpointError, restore_newest, resume_candidates, save_last,
                          _paths)
@@ -251,8 +248,7 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
             echo(f"pmtorch train: --resume: no checkpoint in {out / 'checkpoints'}; starting "
                  "at step 0")
         if point.settle("pmtorch train", log.path, tc.epochs, out, echo):
-            return {"step": point.step, "epoch": point.epoch, "history": [], "best": None,
-                    "complete": True}
+            return point.finished()
 
     def save(p: ResumePoint, metrics=None):
         if not (info.main and out is not None):
@@ -264,59 +260,12 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
             best.consider(metrics["minADE6"], f"step{p.step:08d}", model, opt,
                           {**meta, "metrics": metrics})
 
-    step, history, done, epoch = point.step, [], False, point.epoch
-    n = len(train_loader)
-    for epoch in range(point.epoch, tc.epochs):
-        lr = lr_at_epoch(tc, epoch)
-        set_lr(opt, lr)
-        bar = None
-        if progress and info.main:
-            from tqdm import tqdm
-            bar = tqdm(total=n, desc=f"epoch {epoch}", leave=False)
-        t0 = time.perf_counter()
-        first = point.batch_in_epoch if epoch == point.epoch else 0  # loader.epoch's start
-        pos = first
-        if bar is not None:
-            bar.update(first)
-        for pos, batch in enumerate(train_loader.epoch(epoch, first), start=first + 1):
-            if bar is not None:
-                bar.update(1)
-            row = train_step(runner, opt, batch, cfg, info)
-            step += 1
-            check_finite_step(step, row, batch)
-            if bar is not None:
-                bar.set_postfix(loss=f"{row['loss']:.3f}")
-            if log_due(step, pos, n, tc.log_every):
-                log.write(train_row(step, epoch, lr, row, time.perf_counter() - t0))
-            if tc.ckpt_every_steps and step % tc.ckpt_every_steps == 0:
-                save(ResumePoint(step, *next_position(epoch, pos, n)))
-            if tc.max_steps and step >= tc.max_steps:
-                done = True
-                break
-        if bar is not None:
-            bar.close()
-        after = ResumePoint(step, *next_position(epoch, pos if done else n, n))
-        if val_loader is not None and eval_due(epoch, done or epoch == tc.epochs - 1,
-                                               tc.eval_every_epochs):
-            metrics = evaluate(model, val_loader.epoch(0), cfg, info)
-            check_finite_eval(step, metrics)
-            row = val_row(step, epoch, metrics)
-            history.append(row)
-            log.write(row)
-            echo(val_summary("pmtorch train", step, epoch, metrics))
-            save(after, metrics)
-        save(after)
-        if done:
-            break
-    if info.main and out is not None and log.path is not None and log.path.exists():
-        try:
-            from pmcore.viz import plot_learning_curve
-            plot_learning_curve(log.path, out / "learning_curve.png",
-                                title=f"{out.resolve().name}: learning curve (pmtorch, "
-                                      f"{cfg.name})")
-        except ValueError as e:
-            echo(f"pmtorch train: no learning curve: {e}")
-    return {"step": step, "epoch": epoch, "history": history,
-            "best": str(best.best) if best is not None and best.best else None,
-            "complete": False}
-
+    res = run_epochs("pmtorch train", cfg, train_loader, val_loader, point, log,
+                     step=lambda batch: train_step(runner, opt, batch, cfg, info),
+                     evaluate=lambda: evaluate(model, val_loader.epoch(0), cfg, info),
+                     save=save, set_lr=lambda lr: set_lr(opt, lr), progress=progress,
+                     main=info.main, echo=echo)
+    if info.main:
+        finish_log("pmtorch train", log, out, cfg, echo)
+    res["best"] = str(best.best) if best is not None and best.best else None
+    return res
