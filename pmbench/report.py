@@ -17,11 +17,12 @@ from pathlib import Path
 
 from pmcore.config import Config
 
+from .batches import tokens_padded_fraction
 from .cpu import cpu_info
-from .timing import paired_latency
+from .timing import paired_latency, peak_rss_mb
 
 __all__ = ["BENCH_KEYS", "bench_config", "paired_against", "uses_fast_llm", "run_metadata",
-           "latency_metadata", "each_config", "format_latency", "bench_cli", "write_json_report"]
+           "latency_metadata", "twin_report", "each_config", "format_latency", "bench_cli", "write_json_report"]
 
 # Every key a bench report holds (pmjax and pmtorch alike).
 BENCH_KEYS = ("train_samples_per_s", "infer_ms_p50", "stream_step_ms_p50", "compile_s",
@@ -69,6 +70,45 @@ def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
     if not cfg.llm.enabled:
         meta["llm_note"] = "llm.kind = none: no LLM block"
     return meta
+
+def twin_report(cfg: Config, *, batch: int, steps: int, source: str, batch_np: dict,
+                load_start: float, t_start: float, train: dict, infer_ms: float,
+                stream_ms: float, llm: dict, llm_way: str, loader: dict, matmul: dict,
+                framework: str, paired: dict | None = None, extra: dict | None = None) -> dict:
+    """The bench report of either twin (BENCH_KEYS first), from the parts the twin measured.
+
+    train: {"median_s", "compile_s"} of the train step; infer_ms / stream_ms: the batch-1
+    latencies; llm: the LLM block bench ({way: {"gflops_per_s", "useful_gflops_per_s"}}),
+    `llm_way` the path the model uses; loader: pmbench.batches.loader_throughput's result;
+    matmul: {"n", "gflops_per_s", "bf16_n", "bf16_gflops_per_s"}; framework: "jax x.y" /
+    "torch x.y"; extra: the twin's own keys (after the shared ones, before the run metadata
+    of `run_metadata`); paired: the report's "paired_latency" when a baseline was timed.
+    """
+    chosen = llm.get(llm_way, {})
+    report = {
+        "train_samples_per_s": batch / train["median_s"],
+        "train_step_ms_p50": train["median_s"] * 1e3,
+        "infer_ms_p50": infer_ms,
+        "stream_step_ms_p50": stream_ms,
+        "compile_s": train["compile_s"],
+        "peak_rss_mb": peak_rss_mb(),
+        "llm_gflops_per_s": chosen.get("gflops_per_s"),
+        "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
+        "llm_block": llm,
+        "matmul_gflops_per_s": matmul["gflops_per_s"],
+        "matmul_bf16_gflops_per_s": matmul["bf16_gflops_per_s"],
+        "matmul_n": matmul["n"], "matmul_bf16_n": matmul["bf16_n"],
+        "tokens_padded_fraction": tokens_padded_fraction(batch_np),
+        "loader_samples_per_s": loader["samples_per_s"],
+        "loader_shapes": loader["shapes"],
+        "framework": framework,
+        **(extra or {}),
+        **run_metadata(cfg, batch, steps, source, batch_np, load_start, t_start),
+    }
+    if paired is not None:
+        report["paired_latency"] = paired
+    return report
+
 
 def latency_metadata(cfg: Config, load_start: float, t_start: float) -> dict:
     """The metadata of a `--latency` report: the config, CPU, machine load, wall clock."""

@@ -331,31 +331,15 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     way = "fast_packed" if fast else "model"
     llm = llm_block_bench(model, cfg, frame(arrays, arrays["x_key_valid"].shape[0] - 1),
                           max(2, repeat // 2), [way] if quick else None) if cfg.llm.enabled else {}
-    chosen = llm.get(way, {})
     loader = bb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
     mm = 512 if quick else 2048
     mm_bf16 = matmul_size(mm, torch.bfloat16)
-    report = {
-        "train_samples_per_s": batch / train_t["median_s"],
-        "train_step_ms_p50": train_t["median_s"] * 1e3,
-        "infer_ms_p50": infer_ms,
-        "stream_step_ms_p50": stream_ms,
-        "compile_s": 0.0,
-        "compile_note": "torch eager: nothing is compiled",
-        "peak_rss_mb": tm.peak_rss_mb(),
-        "llm_gflops_per_s": chosen.get("gflops_per_s"),
-        "llm_useful_gflops_per_s": chosen.get("useful_gflops_per_s"),
-        "llm_block": llm,
-        "matmul_gflops_per_s": matmul_gflops(mm),
-        "matmul_bf16_gflops_per_s": matmul_gflops(mm_bf16, dtype=torch.bfloat16),
-        "matmul_n": mm, "matmul_bf16_n": mm_bf16,
-        "tokens_padded_fraction": bb.tokens_padded_fraction(arrays_batch),
-        "loader_samples_per_s": loader["samples_per_s"],
-        "loader_shapes": loader["shapes"],
-        "framework": f"torch {torch.__version__}", "threads": threads,
-        "malloc": malloc,
-        **rp.run_metadata(cfg, batch, repeat, source, arrays, load0, t_start),
-    }
-    if paired is not None:
-        report["paired_latency"] = paired
-    return report
+    matmul = {"n": mm, "gflops_per_s": matmul_gflops(mm), "bf16_n": mm_bf16,
+              "bf16_gflops_per_s": matmul_gflops(mm_bf16, dtype=torch.bfloat16)}
+    return rp.twin_report(cfg, batch=batch, steps=repeat, source=source,
+                          batch_np=arrays_batch, load_start=load0, t_start=t_start,
+                          train={"median_s": train_t["median_s"], "compile_s": 0.0},
+                          infer_ms=infer_ms, stream_ms=stream_ms, llm=llm, llm_way=way,
+                          loader=loader, matmul=matmul, framework=f"torch {torch.__version__}",
+                          paired=paired, extra={"compile_note": "torch eager: nothing is compiled",
+                                                "threads": threads, "malloc": malloc})
