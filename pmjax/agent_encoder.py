@@ -13,7 +13,8 @@ from flax import nnx
 from pmcore.config import ModelConfig
 from pmcore.fpn import fpn_suffix_starts, interpolation_matrix
 from pmcore.masks import neighborhood_mask
-from pmjax.layers import Block, Conv1d, LayerNorm, split_key
+from pmjax.layers import Block, Conv1d, LayerNorm
+from pmjax.prng import split_key
 
 __all__ = ["interpolate_linear", "Downsample", "AgentLevel", "AgentEncoder", "level_lengths",
            "interpolation_matrix", "fpn_suffix_starts"]

@@ -14,9 +14,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from pmjax.prng import (GOLDEN, const_init, fmix32, key_words, split_key, uniform_init,
+                        xavier_init)
+
 __all__ = [
-    "Frozen", "FrozenCopy", "split_key", "split_key_array", "keep_mask", "uniform_init",
-    "normal_init", "const_init", "xavier_init", "dropout", "drop_path", "gelu", "linear",
+    "Frozen", "FrozenCopy", "keep_mask", "dropout", "drop_path", "gelu", "linear",
     "Conv1d", "layer_norm", "LayerNorm", "BatchNorm", "Mlp", "attention_probs",
     "attention_values", "Attention", "Block",
 ]
@@ -33,73 +35,6 @@ class FrozenCopy(Frozen):
     `pmjax.fast.refresh` recomputes it after the kernels are assigned."""
 
 
-def split_key(key, n: int) -> list:
-    """n independent keys, or n Nones when `key` is None (dropout off).
-
-    A child is the pair (parent seed, salt): the salt is a Python int hashed from the
-    parent's salt and the child index, so splitting costs nothing at run time and adds no
-    HLO; `keep_mask` folds the salt into its counter hash as a constant. (jax.random.split
-    ran threefry, which XLA:CPU compiles into a 5-trip while loop per split: 95 loops and
-    ~1200 copies in a RealMotion train step.) `split_key_array` gives array seeds (one
-    fused hash) where keys must be stacked, as for lax.scan.
-    """
-    if key is None:
-        return [None] * n
-    base, salt = key if isinstance(key, tuple) else (key, 0)
-    return [(base, _fmix32_int(_fmix32_int(salt ^ 0x5BD1E995) + j + 1)) for j in range(n)]
-
-
-def split_key_array(key, n: int):
-    """(n, 2) uint32 child seeds of `key` (a PRNG key, seed array or split_key child), hashed
-    from its words; None when key is None."""
-    if key is None:
-        return None
-    a, b = _key_words(key)
-    i = jax.lax.iota(jnp.uint32, n)
-    w0 = _fmix32(_fmix32(i * jnp.uint32(_GOLDEN) + a) ^ b)
-    w1 = _fmix32(_fmix32(w0 + b) ^ (i + jnp.uint32(_GOLDEN)))
-    return jnp.stack([w0, w1], 1)
-
-
-def _fmix32_int(h: int) -> int:
-    """_fmix32 on a Python int (static salts)."""
-    h &= 0xFFFFFFFF
-    h ^= h >> 16
-    h = (h * 0x85EBCA6B) & 0xFFFFFFFF
-    h ^= h >> 13
-    h = (h * 0xC2B2AE35) & 0xFFFFFFFF
-    return h ^ (h >> 16)
-
-
-_GOLDEN = 0x9E3779B9
-
-
-def _fmix32(h):
-    """murmur3's 32-bit finaliser: a bijection of uint32 with full avalanche."""
-    h = h ^ (h >> 16)
-    h = h * jnp.uint32(0x85EBCA6B)
-    h = h ^ (h >> 13)
-    h = h * jnp.uint32(0xC2B2AE35)
-    return h ^ (h >> 16)
-
-
-def _key_words(key):
-    """A PRNG key (typed, any impl, or a raw uint32 array, or a split_key child) as two
-    uint32 seed words."""
-    if isinstance(key, tuple):
-        base, salt = key
-        a, b = _key_words(base)
-        return _fmix32(a ^ jnp.uint32(salt)), b
-    if jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
-        key = jax.random.key_data(key)
-    w = jnp.asarray(key).reshape(-1).astype(jnp.uint32)
-    a = w[0]
-    b = _fmix32(w[-1] + jnp.uint32(_GOLDEN))
-    for i in range(1, w.shape[0] - 1):       # rbg keys carry 4 words: fold them all in
-        a = _fmix32(a ^ w[i])
-    return _fmix32(a), b
-
-
 def keep_mask(shape, p: float, key):
     """Bool mask of `shape`, each entry False with probability p, a pure function of `key`.
 
@@ -112,12 +47,12 @@ def keep_mask(shape, p: float, key):
     drop in every pmjax run (the README main job's metrics depend on it), so it is the
     reference's, not a fast path.
     """
-    a, b = _key_words(key)
+    a, b = key_words(key)
     n = math.prod(shape)
     if n >= 2 ** 32:
         raise ValueError(f"keep_mask: {n} entries do not fit the 32-bit counter (shape {shape})")
     i = jax.lax.iota(jnp.uint32, n).reshape(shape)
-    h = _fmix32(_fmix32(i * jnp.uint32(_GOLDEN) + a) ^ b)
+    h = fmix32(fmix32(i * jnp.uint32(GOLDEN) + a) ^ b)
     threshold = min(int(round(p * 2.0 ** 32)), 2 ** 32 - 1)
     return h >= jnp.uint32(threshold)
 
@@ -148,45 +83,6 @@ def gelu(x):
     return jax.nn.gelu(x, approximate=False)
 
 
-def _np_init(sample, traced):
-    """An initializer drawing from NumPy, seeded by the jax key's bits.
-
-    JAX's threefry compiles once per shape on CPU (about a second each), which made building a
-    model take tens of seconds; NumPy draws are immediate. Under tracing (nnx.eval_shape,
-    jit) the key is abstract and `traced(key, shape, dtype)` (plain jax.random) is used.
-    """
-    def init(key, shape, dtype=jnp.float32):
-        if isinstance(key, jax.core.Tracer):
-            return traced(key, shape, dtype)
-        bits = np.asarray(jax.random.key_data(key)).ravel().astype(np.uint64)
-        return jnp.asarray(sample(np.random.default_rng(bits), tuple(shape)).astype(dtype))
-    return init
-
-
-def uniform_init(bound: float):
-    return _np_init(lambda g, s: g.uniform(-bound, bound, s),
-                    lambda k, s, d: jax.random.uniform(k, s, d, -bound, bound))
-
-
-def normal_init(std: float):
-    return _np_init(lambda g, s: g.normal(0.0, std, s),
-                    lambda k, s, d: std * jax.random.normal(k, s, d))
-
-
-def const_init(value: float):
-    return _np_init(lambda g, s: np.full(s, value), lambda k, s, d: jnp.full(s, value, d))
-
-
-def xavier_init():
-    """xavier-uniform for a (fan_in, fan_out) kernel: U(+-sqrt(6 / (fan_in + fan_out)))."""
-    def init(key, shape, dtype=jnp.float32):
-        return uniform_init(math.sqrt(6.0 / (shape[0] + shape[1])))(key, shape, dtype)
-    return init
-
-
-_uniform = uniform_init
-
-
 def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
            rngs: nnx.Rngs) -> nnx.Linear:
     """An nnx.Linear (kernel (in, out), bias) with an upstream initialisation (UPSTREAM_SPEC
@@ -201,11 +97,11 @@ def linear(d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier",
     if init == "xavier":
         k, b = xavier_init(), zeros
     elif init == "xavier_fused3":
-        k, b = _uniform(math.sqrt(6.0 / (d_in + 3 * d_out))), zeros
+        k, b = uniform_init(math.sqrt(6.0 / (d_in + 3 * d_out))), zeros
     elif init == "torch":
-        k = b = _uniform(1.0 / math.sqrt(d_in))
+        k = b = uniform_init(1.0 / math.sqrt(d_in))
     elif init == "torch_zero_bias":
-        k, b = _uniform(1.0 / math.sqrt(d_in)), zeros
+        k, b = uniform_init(1.0 / math.sqrt(d_in)), zeros
     elif init == "zeros":
         k = b = zeros
     else:

@@ -13,7 +13,7 @@ from flax import nnx
 from pmcore.contract import frame as frame_of
 from pmcore.contract import model_arrays
 from pmcore.trainspec import LOSS_PARTS, frames_trained, streams_on
-from pmjax.layers import split_key_array
+from pmjax.prng import split_key_array
 
 __all__ = ["smooth_l1", "best_mode", "frame_loss", "has_streams", "clip_loss"]
 

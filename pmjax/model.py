@@ -17,7 +17,8 @@ from pmcore.masks import lane_bn_mask
 from pmjax.agent_encoder import AgentEncoder
 from pmjax.decoder import DensePredictor, MultimodalDecoder, PredictionHead
 from pmjax.lane_encoder import LaneEncoder
-from pmjax.layers import Block, LayerNorm, Mlp, linear, normal_init, split_key
+from pmjax.layers import Block, LayerNorm, Mlp, linear
+from pmjax.prng import normal_init, split_key
 from pmjax.llm import LLMStack
 from pmjax.stream import InteractionModule
 

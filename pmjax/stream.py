@@ -16,8 +16,8 @@ from pmjax.layers import (
     drop_path,
     layer_norm,
     linear,
-    split_key,
 )
+from pmjax.prng import split_key
 
 __all__ = ["pose_encoding", "MLN", "InterBlock", "InteractionModule"]
 

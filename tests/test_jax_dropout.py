@@ -71,7 +71,7 @@ def test_split_key_children_are_independent(impl):
     """split_key's salted children and split_key_array's seeds (no threefry): deterministic,
     siblings, nested grandchildren and array seeds give masks with the keep rate and pairwise
     joint rate q^2, and neither lowers to a while loop."""
-    from pmjax.layers import split_key, split_key_array
+    from pmjax.prng import split_key, split_key_array
 
     parent = jax.random.key(11, impl=impl)
     kids = split_key(parent, 4)

@@ -26,8 +26,7 @@ TORCH_EXTRA = {"training", "device"}
 # names public in one twin only, each with its reason
 JAX_ONLY = {
     "layers": {"Frozen", "FrozenCopy",              # nnx variable kinds (pmtorch: requires_grad)
-               "split_key", "split_key_array",      # explicit RNG keys
-               "uniform_init", "normal_init", "const_init", "xavier_init", "linear",  # JAX_INIT
+               "linear",                            # JAX_INIT (draws of pmjax.prng)
                "gelu", "layer_norm", "LayerNorm", "Conv1d",   # torch.nn / F built-ins
                "attention_probs", "attention_values"},        # Attention.attend's two halves
     "agent_encoder": {"level_lengths", "interpolation_matrix", "fpn_suffix_starts"},
