@@ -42,7 +42,7 @@ from pmcore.geometry import to_global
 from pmcore.ingest import COMBINED_TYPE, FINE_TYPES, MAX_ABS_POSITION, MAX_SPEED, IngestReport
 from pmcore.metrics import softmax
 
-__all__ = ["forecast", "OnlineInputError", "Observations", "OnlineReport", "OnlineFrame", "OnlineScene",
+__all__ = ["StreamForecaster", "OnlineInputError", "Observations", "OnlineReport", "OnlineFrame", "OnlineScene",
            "Prediction", "to_prediction", "memory_break", "MAX_RELATIVE_TIME"]
 
 # frame timestamps are float32: beyond this many seconds from the time origin they lose ms
@@ -336,20 +336,43 @@ def memory_break(last: tuple[str, float] | None, frame: OnlineFrame) -> str | No
     return None
 
 
-def forecast(forecaster, frame: OnlineFrame, host_step) -> Prediction:
-    """Both twins' `Forecaster.forecast`: the memory is reset first when memory_break says it
-    cannot carry, then `host_step(frame.arrays)` (the twin's step, outputs as NumPy) and
-    to_prediction. Sets the forecaster's `last_timing` (model and to-global milliseconds) and
-    the (focal track, t) the next call is checked against."""
-    import time
+class StreamForecaster:
+    """What both twins' `Forecaster` keep between frames: `memory` (None at a stream's start),
+    `frames_seen` (frames since the stream started, the memory's age), `last_timing` (model
+    and to-global milliseconds of the last forecast) and the (focal track, t) the next
+    forecast is checked against (memory_break).
 
-    if memory_break(forecaster._last, frame) is not None:
-        forecaster.reset()
-    t0 = time.perf_counter()
-    out = host_step(frame.arrays)
-    t1 = time.perf_counter()
-    pred = to_prediction(frame, out)
-    forecaster.last_timing = {"model": round((t1 - t0) * 1e3, 3),
-                              "global": round((time.perf_counter() - t1) * 1e3, 3)}
-    forecaster._last = (frame.focal_track_id, frame.t)
-    return pred
+    A twin supplies `_run(frame, memory) -> (outputs, new_memory)` (its eval-mode forward on
+    the frame's arrays) and `_host(outputs) -> {name: NumPy array}`.
+    """
+
+    def reset(self) -> None:
+        """Forget the memory: the next frame starts a new stream."""
+        self.memory = None
+        self.frames_seen = 0
+        self.last_timing: dict[str, float] = {}
+        self._last = None             # (focal_track_id, t) of the last forecast
+
+    def step(self, frame: dict) -> dict:
+        """frame arrays (B, ...) -> outputs y_hat (B, K, F, 2), pi (B, K), y_hat_others
+        (B, N - 1, F, 2) as the twin's arrays; the memory moves on to this frame."""
+        out, self.memory = self._run(frame, self.memory)
+        self.frames_seen += 1
+        return out
+
+    def forecast(self, frame: OnlineFrame) -> Prediction:
+        """An OnlineFrame -> its Prediction (global coordinates, float64; to_prediction). The
+        memory is reset first when memory_break says it cannot carry (another focal track,
+        time not moving on)."""
+        import time
+
+        if memory_break(self._last, frame) is not None:
+            self.reset()
+        t0 = time.perf_counter()
+        out = self._host(self.step(frame.arrays))
+        t1 = time.perf_counter()
+        pred = to_prediction(frame, out)
+        self.last_timing = {"model": round((t1 - t0) * 1e3, 3),
+                            "global": round((time.perf_counter() - t1) * 1e3, 3)}
+        self._last = (frame.focal_track_id, frame.t)
+        return pred

@@ -14,6 +14,7 @@ from flax import nnx
 from pmcore.config import Config
 from pmcore.llm_weights import resolve_llm_weights
 from pmcore.masks import lane_bn_mask
+from pmcore.online import StreamForecaster
 from pmjax.agent_encoder import AgentEncoder
 from pmjax.decoder import DensePredictor, MultimodalDecoder, PredictionHead
 from pmjax.lane_encoder import LaneEncoder
@@ -250,15 +251,15 @@ def _forecast_steps(graphdef):
     return PROGRAMS.get(("forecast", graphdef), build)
 
 
-class Forecaster:
-    """Online use: `step(frame) -> outputs`, keeping the stream memory between calls.
+class Forecaster(StreamForecaster):
+    """Online use (pmcore.online.StreamForecaster: `step(frame) -> outputs`, `forecast(
+    online_frame) -> Prediction`, `reset()`, `memory`, `frames_seen`, `last_timing`).
 
     frame: one sub-scene's arrays (pmcore.contract.frame of a batch, B may be 1, or an
-    `OnlineFrame.arrays` of pmcore.online). The first call (and the first after `reset()`)
-    runs without memory. Eval mode, jitted (one compile per frame shape, plus one for the
-    memory-less first frame), shared by every Forecaster of the same model graph (the weights
-    are an argument). `forecast(online_frame) -> Prediction` is the same in global
-    coordinates. The twin of pmtorch.model.Forecaster (same methods and attributes).
+    `OnlineFrame.arrays` of pmcore.online); outputs are jax arrays. The first call (and the
+    first after `reset()`) runs without memory. Eval mode, jitted (one compile per frame shape,
+    plus one for the memory-less first frame), shared by every Forecaster of the same model
+    graph (the weights are an argument). The twin of pmtorch.model.Forecaster.
     """
 
     def __init__(self, model: PanguMotion):
@@ -266,32 +267,12 @@ class Forecaster:
         self._first, self._next = _forecast_steps(self.graphdef)
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the memory: the next frame starts a new stream."""
-        self.memory = None
-        self.frames_seen = 0          # frames since the stream started (the memory's age)
-        self.last_timing: dict[str, float] = {}
-        self._last = None             # (focal_track_id, t) of the last forecast
-
-    def step(self, frame: dict) -> dict:
-        """frame arrays (B, ...) -> outputs y_hat (B, K, F, 2), pi (B, K), y_hat_others
-        (B, N - 1, F, 2) as jax arrays; the memory moves on to this frame."""
+    def _run(self, frame: dict, memory):
         f = {k: jnp.asarray(v) for k, v in frame.items()
              if not isinstance(v, np.ndarray) or v.dtype.kind != "U"}
-        if self.memory is None:
-            out, self.memory = self._first(self.state, f)
-        else:
-            out, self.memory = self._next(self.state, f, self.memory)
-        self.frames_seen += 1
-        return out
+        if memory is None:
+            return self._first(self.state, f)
+        return self._next(self.state, f, memory)
 
-    def forecast(self, frame) -> "Prediction":
-        """A pmcore.online.OnlineFrame -> its Prediction (global coordinates, float64).
-
-        The memory is reset first when pmcore.online.memory_break says it cannot carry (another
-        focal track, time not moving on). `last_timing`: model and to-global milliseconds
-        (pmcore.online.forecast, shared by both twins).
-        """
-        from pmcore.online import forecast
-
-        return forecast(self, frame, lambda arrays: jax.device_get(self.step(arrays)))
+    def _host(self, outputs: dict) -> dict:
+        return jax.device_get(outputs)

@@ -16,6 +16,7 @@ from torch import nn
 from pmcore.config import Config
 from pmcore.llm_weights import resolve_llm_weights
 from pmcore.masks import lane_bn_mask, last_lane_slot
+from pmcore.online import StreamForecaster
 
 from . import fast
 from .agent_encoder import AgentEncoder
@@ -284,43 +285,24 @@ def build_model(cfg: Config, llm_tensors: dict | None = None, seed: int = 0,
     return model
 
 
-class Forecaster:
-    """Online use: `step(frame) -> outputs`, keeping the stream memory between calls.
+class Forecaster(StreamForecaster):
+    """Online use (pmcore.online.StreamForecaster: `step(frame) -> outputs`, `forecast(
+    online_frame) -> Prediction`, `reset()`, `memory`, `frames_seen`, `last_timing`).
 
     frame: one sub-scene's arrays (pmcore.contract.frame of a batch, B may be 1, or an
-    `OnlineFrame.arrays` of pmcore.online), numpy or torch. The first call (and the first after
-    `reset()`) runs without memory. Eval mode, no autograd, on the model's device.
-    `forecast(online_frame) -> Prediction` is the same in global coordinates. The twin of
-    pmjax.model.Forecaster (same methods and attributes).
+    `OnlineFrame.arrays` of pmcore.online), numpy or torch; outputs are tensors. The first call
+    (and the first after `reset()`) runs without memory. Eval mode, no autograd, on the model's
+    device. The twin of pmjax.model.Forecaster.
     """
 
     def __init__(self, model: PanguMotion):
         self.model = model.eval()
         self.reset()
 
-    def reset(self) -> None:
-        """Forget the memory: the next frame starts a new stream."""
-        self.memory = None
-        self.frames_seen = 0          # frames since the stream started (the memory's age)
-        self.last_timing: dict[str, float] = {}
-        self._last = None             # (focal_track_id, t) of the last forecast
-
-    def step(self, frame: dict) -> dict:
-        """frame arrays (B, ...) -> outputs y_hat (B, K, F, 2), pi (B, K), y_hat_others
-        (B, N - 1, F, 2) as tensors; the memory moves on to this frame."""
+    def _run(self, frame: dict, memory):
         self.model.eval()
         with torch.inference_mode():
-            out, self.memory = self.model(frame, self.memory)
-        self.frames_seen += 1
-        return out
+            return self.model(frame, memory)
 
-    def forecast(self, frame) -> "Prediction":
-        """A pmcore.online.OnlineFrame -> its Prediction (global coordinates, float64).
-
-        The memory is reset first when pmcore.online.memory_break says it cannot carry (another
-        focal track, time not moving on). `last_timing`: model and to-global milliseconds
-        (pmcore.online.forecast, shared by both twins).
-        """
-        from pmcore.online import forecast
-
-        return forecast(self, frame, lambda arrays: {k: v.cpu().numpy() for k, v in self.step(arrays).items()})
+    def _host(self, outputs: dict) -> dict:
+        return {k: v.cpu().numpy() for k, v in outputs.items()}
