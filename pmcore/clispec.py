@@ -234,3 +234,13 @@ def report_predict(prog: str, args, predictions: dict, out: Path, device: str) -
     emit_json(args, {"command": "predict", "split": args.split, "scenes": len(predictions),
                      "submission": str(path), "device": device})
     return 0
+
+
+def report_info(args, cfg, counts: dict) -> int:
+    """info's parameter table (pmcore.rundata.param_table) or, with --json, its report."""
+    from pmcore.rundata import param_table
+
+    if args.json is None:
+        print(param_table(cfg.name, counts))
+    emit_json(args, counts)
+    return 0

@@ -16,9 +16,9 @@ import json
 import sys
 from pathlib import Path
 
-from pmcore.clispec import (build_parser as _build, echo_for, emit_json, missing_ckpt,
-                            report_eval, report_predict, report_train, write_eval,
-                            write_final_metrics)
+from pmcore.clispec import (build_parser as _build, echo_for, missing_ckpt,
+                            report_eval, report_info, report_predict, report_train,
+                            write_eval, write_final_metrics)
 from pmcore.envhelp import environment_help
 from pmcore.errors import cli_main
 
@@ -197,15 +197,11 @@ def _cmd_predict(args, cfg, info) -> int:
 def _cmd_info(args, cfg, info=None) -> int:
     from flax import nnx
 
-    from pmcore.rundata import param_table
     from pmjax.info import param_counts
     from pmjax.model import PanguMotion
 
-    counts = param_counts(nnx.eval_shape(lambda: PanguMotion(cfg, rngs=nnx.Rngs(0))))
-    if args.json is None:
-        print(param_table(cfg.name, counts))
-    emit_json(args, counts)
-    return 0
+    return report_info(args, cfg, param_counts(
+        nnx.eval_shape(lambda: PanguMotion(cfg, rngs=nnx.Rngs(0)))))
 
 
 def _model_and_weights(args, cfg, info):

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import pmtorch  # noqa: F401  (sets TORCH_DEVICE_BACKEND_AUTOLOAD before torch is imported)
 from pmcore.clispec import (build_parser as _build, echo_for, emit_json, missing_ckpt,
-                            report_eval, report_predict, report_train, write_eval,
-                            write_final_metrics)
+                            report_eval, report_info, report_predict, report_train,
+                            write_eval, write_final_metrics)
 from pmcore.envhelp import environment_help
 from pmcore.errors import cli_main
 
@@ -218,16 +218,11 @@ def _cmd_predict(args, cfg, info) -> int:
 def _cmd_info(args, cfg, info=None) -> int:
     import torch
 
-    from pmcore.rundata import param_table
     from pmtorch.info import param_counts
     from pmtorch.model import PanguMotion
 
     with torch.device("meta"):  # counts only: no memory, no LLM weights needed
-        counts = param_counts(PanguMotion(cfg))
-    if args.json is None:
-        print(param_table(cfg.name, counts))
-    emit_json(args, counts)
-    return 0
+        return report_info(args, cfg, param_counts(PanguMotion(cfg)))
 
 
 def _model_and_weights(args, cfg, info):
