@@ -22,7 +22,7 @@ import numpy as np
 from .batching import (batch_from_flat, batch_indices, bucket, collate_flat, epoch_order,
                        shard_indices)
 
-__all__ = ["RunBatches", "batches_per_epoch", "epoch_batches", "STAGES"]
+__all__ = ["RunBatches", "RunLoader", "batches_per_epoch", "epoch_batches", "STAGES"]
 
 # the per-stage seconds that RunBatches.record adds up when `timings` is on (pmbench.loader)
 STAGES = ("read", "collate")
@@ -122,3 +122,34 @@ class RunBatches:
     def time_stages(self) -> None:
         """Adds up seconds per stage (STAGES) in `timings` from now on."""
         self.timings = dict.fromkeys(STAGES, 0.0)
+
+
+class RunLoader:
+    """What both ecosystem loaders (pmjax.data.GrainLoader, pmtorch.data.TorchLoader) hold:
+    the run's RunBatches, the worker count and prefetch depth (data.num_workers / data.prefetch
+    unless given), the epochs (train.epochs; 1 for a config without a train section), the
+    next record `_next` and the open iterator `_it`. `cfg`: a Config or a DataConfig.
+    A loader adds `epoch(e, start=0)` (epoch e's batches from `start`) and `state()`."""
+
+    def __init__(self, dataset, cfg, batch_size: int | None = None, seed: int = 0,
+                 shuffle: bool = False, drop_last: bool = False, rank: int = 0,
+                 world: int = 1, num_workers: int | None = None, epochs: int | None = None,
+                 prefetch: int | None = None):
+        data = getattr(cfg, "data", cfg)
+        self.batches = RunBatches(dataset, data, int(batch_size or data.batch_size), seed,
+                                  shuffle, drop_last, rank, world)
+        self.dataset, self.cfg = dataset, data
+        self.num_workers = data.num_workers if num_workers is None else int(num_workers)
+        self.prefetch = max(1, data.prefetch if prefetch is None else int(prefetch))
+        train = getattr(cfg, "train", None)
+        self.epochs = int(epochs if epochs is not None else (train.epochs if train else 1))
+        self._it, self._next = None, 0
+
+    def __len__(self) -> int:
+        return len(self.batches)
+
+    def indices(self, epoch: int):
+        return self.batches.indices(epoch)
+
+    def __iter__(self):
+        return self.epoch(0)

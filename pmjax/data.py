@@ -19,6 +19,8 @@ from __future__ import annotations
 
 from typing import Iterator
 
+from pmcore.loader import RunLoader
+
 __all__ = ["GrainLoader", "make_loader", "grain_version"]
 
 
@@ -38,33 +40,20 @@ class _Record:
         return self.batches.flat_record(int(g))
 
 
-class GrainLoader:
-    """The run's batches through Grain; `epoch(e, start=0)` yields epoch e's from `start`."""
+class GrainLoader(RunLoader):
+    """The run's batches through Grain (pmcore.loader.RunLoader); `epoch(e, start=0)` yields
+    epoch e's from `start`. rank / world default to this JAX process's."""
 
     def __init__(self, dataset, cfg, batch_size: int | None = None, seed: int = 0,
                  shuffle: bool = False, drop_last: bool = False, rank: int | None = None,
                  world: int | None = None, num_workers: int | None = None,
                  epochs: int | None = None, prefetch: int | None = None):
-        from pmcore.loader import RunBatches
-
-        data = getattr(cfg, "data", cfg)
         if rank is None or world is None:
             import jax
             rank, world = jax.process_index(), jax.process_count()
-        self.batches = RunBatches(dataset, data, int(batch_size or data.batch_size), seed,
-                                  shuffle, drop_last, rank, world)
-        self.dataset, self.cfg = dataset, data
-        self.num_workers = data.num_workers if num_workers is None else int(num_workers)
-        self.buffer = max(1, data.prefetch if prefetch is None else int(prefetch))
-        train = getattr(cfg, "train", None)
-        self.epochs = int(epochs if epochs is not None else (train.epochs if train else 1))
-        self._it, self._start, self._next, self._restored = None, 0, 0, None
-
-    def __len__(self) -> int:
-        return len(self.batches)
-
-    def indices(self, epoch: int):
-        return self.batches.indices(epoch)
+        super().__init__(dataset, cfg, batch_size, seed, shuffle, drop_last, rank, world,
+                         num_workers, epochs, prefetch)
+        self._start, self._restored = 0, None
 
     # ------------------------------------------------------------------ the pipeline
     def _open(self, start: int, grain_state: dict | None = None) -> None:
@@ -76,7 +65,7 @@ class GrainLoader:
         ids = ds.to_iter_dataset(grain.ReadOptions(num_threads=0, prefetch_buffer_size=0))
         if self.num_workers > 0:
             ids = ids.mp_prefetch(grain.MultiprocessingOptions(
-                num_workers=self.num_workers, per_worker_buffer_size=self.buffer))
+                num_workers=self.num_workers, per_worker_buffer_size=self.prefetch))
         self._it = iter(ids)
         if grain_state is not None:
             self._it.set_state(grain_state)
@@ -109,9 +98,6 @@ class GrainLoader:
             flat = next(self._it)
             self._next += 1
             yield batch_from_flat(flat)
-
-    def __iter__(self) -> Iterator[dict]:
-        return self.epoch(0)
 
     # ------------------------------------------------------------------ resume
     def state(self) -> dict:

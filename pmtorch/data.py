@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Iterator
 
 from pmcore.errors import DataError
+from pmcore.loader import RunLoader
 from pmcore.rundata import split_dataset
 
 __all__ = ["DataError", "prepare_data", "split_dataset", "TorchLoader", "RunSampler",
@@ -82,31 +83,9 @@ class RunSampler:
         return max(0, self.stop - self.start)
 
 
-class TorchLoader:
-    """The run's batches through torch's DataLoader; `epoch(e, start=0)` yields epoch e's
-    batches from `start` (NumPy dicts, as pmcore.batching.collate)."""
-
-    def __init__(self, dataset, cfg, batch_size: int | None = None, seed: int = 0,
-                 shuffle: bool = False, drop_last: bool = False, rank: int = 0,
-                 world: int = 1, num_workers: int | None = None, epochs: int | None = None,
-                 prefetch: int | None = None):
-        from pmcore.loader import RunBatches
-
-        data = getattr(cfg, "data", cfg)
-        self.batches = RunBatches(dataset, data, int(batch_size or data.batch_size), seed,
-                                  shuffle, drop_last, rank, world)
-        self.dataset, self.cfg = dataset, data
-        self.num_workers = data.num_workers if num_workers is None else int(num_workers)
-        self.prefetch = max(1, data.prefetch if prefetch is None else int(prefetch))
-        train = getattr(cfg, "train", None)
-        self.epochs = int(epochs if epochs is not None else (train.epochs if train else 1))
-        self._it, self._next = None, 0
-
-    def __len__(self) -> int:
-        return len(self.batches)
-
-    def indices(self, epoch: int):
-        return self.batches.indices(epoch)
+class TorchLoader(RunLoader):
+    """The run's batches through torch's DataLoader (pmcore.loader.RunLoader); `epoch(e,
+    start=0)` yields epoch e's batches from `start` (NumPy dicts, as pmcore.batching.collate)."""
 
     def _open(self, g0: int) -> None:
         """One DataLoader from record g0 to the end of the run: its workers live across
@@ -145,9 +124,6 @@ class TorchLoader:
             buf, layout, meta = next(self._it)
             self._next += 1
             yield batch_from_flat((buf.numpy(), layout, meta))
-
-    def __iter__(self) -> Iterator[dict]:
-        return self.epoch(0)
 
     def state(self) -> dict:
         """JSON: the next record (the sampler's start on resume: `epoch(e, start)` opens the
