@@ -22,7 +22,8 @@ from .cpu import cpu_info
 from .timing import paired_latency, peak_rss_mb
 
 __all__ = ["BENCH_KEYS", "bench_config", "paired_against", "uses_fast_llm", "run_metadata",
-           "latency_metadata", "twin_report", "each_config", "format_latency", "bench_cli", "write_json_report"]
+           "latency_metadata", "twin_report", "each_config", "format_latency", "bench_cli",
+           "write_json_report"]
 
 # Every key a bench report holds (pmjax and pmtorch alike).
 BENCH_KEYS = ("train_samples_per_s", "infer_ms_p50", "stream_step_ms_p50", "compile_s",

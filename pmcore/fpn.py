@@ -4,6 +4,9 @@ Upstream (UPSTREAM_SPEC B.2) builds the top-down pyramid lateral[i-1] += interpo
 with torch F.interpolate(mode="linear", align_corners=False), then keeps only the last time step
 of fpn_conv(lateral[0]). Both twins compute only the steps that last output depends on
 (`fpn_suffix_starts`), with the interpolation as a constant matrix (`interpolation_matrix`).
+
+Both are memoised (functools.lru_cache): pure functions of a few ints, built once per level
+length; the cached matrix is read-only. No program or compile is shared through them.
 """
 
 from __future__ import annotations

@@ -42,8 +42,8 @@ from pmcore.geometry import to_global
 from pmcore.ingest import COMBINED_TYPE, FINE_TYPES, MAX_ABS_POSITION, MAX_SPEED, IngestReport
 from pmcore.metrics import softmax
 
-__all__ = ["StreamForecaster", "OnlineInputError", "Observations", "OnlineReport", "OnlineFrame", "OnlineScene",
-           "Prediction", "to_prediction", "memory_break", "MAX_RELATIVE_TIME"]
+__all__ = ["StreamForecaster", "OnlineInputError", "Observations", "OnlineReport", "OnlineFrame",
+           "OnlineScene", "Prediction", "to_prediction", "memory_break", "MAX_RELATIVE_TIME"]
 
 # frame timestamps are float32: beyond this many seconds from the time origin they lose ms
 MAX_RELATIVE_TIME = 1e5

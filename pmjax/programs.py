@@ -17,8 +17,9 @@ caller's optimizer and serves every optimizer `pmjax.optim.make_optimizer` build
 values (the same transformation, state layout and schedule).
 
 A table holds at most `maxsize` programs (the oldest built is dropped first; a dropped program
-compiles again when its key comes back). `PROGRAMS` is the process's default table (what the CLI, the tests and parity share); a caller
-that wants programs of its own passes a fresh `Programs()`, and `clear()` drops every entry.
+compiles again when its key comes back). `PROGRAMS` is the process's default table (what the
+CLI, the tests and parity share); a caller that wants programs of its own passes a fresh
+`Programs()` (pmjax.train.Trainer's `programs`), and `clear()` drops every entry.
 """
 
 from __future__ import annotations

@@ -1,5 +1,6 @@
-"""Jitted train / eval steps, data parallelism and the epoch loop (the run's meaning:
-pmcore.trainspec; `fit`, `evaluate` and `run_clip` have pmtorch.train's signatures and results).
+"""Jitted train / eval steps, data parallelism and `fit` (the run's meaning and its epoch
+loop: pmcore.trainspec.run_epochs; `fit`, `evaluate` and `run_clip` have pmtorch.train's
+signatures and results).
 
 The state is the nnx.State of (model, optimizer): params, BatchNorm stats, the Frozen LLM
 arrays, the optax state and the step count. `train_step(state, batch, rng)` is a pure jitted
@@ -287,8 +288,8 @@ def _resume(trainer, ck, resume, out, loader, echo) -> ResumePoint:
 
 def fit(model, cfg, train_loader, val_loader=None, out_dir=None, info: DistInfo | None = None,
         resume=None, progress: bool = True, echo=print) -> dict:
-    """The epoch loop (pmcore.trainspec: frames, log rows, schedule, resume point). Trains
-    `model` in place (its state is the trained one on return); orbax checkpoints under
+    """Training over pmcore.trainspec.run_epochs (frames, log rows, schedule, resume point).
+    Trains `model` in place (its state is the trained one on return); orbax checkpoints under
     <out>/checkpoints every train.ckpt_every_steps and at each epoch end, the best
     train.keep_best by validation minADE6; each validation printed as one line
     (pmcore.rundata.val_summary) through `echo` (process 0).

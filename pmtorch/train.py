@@ -1,6 +1,6 @@
-"""Training and evaluation: steps, the epoch loop, checkpoints, DDP via torchrun (the run's
-meaning: pmcore.trainspec; `fit`, `evaluate` and `run_clip` have pmjax.train's signatures and
-results).
+"""Training and evaluation: steps, `fit` (its epoch loop: pmcore.trainspec.run_epochs),
+checkpoints, DDP via torchrun (the run's meaning: pmcore.trainspec; `fit`, `evaluate` and
+`run_clip` have pmjax.train's signatures and results).
 
 A batch is the NumPy dict of pmcore.batching.collate ((G, B, ...) arrays + META_FIELDS).
 Data parallelism: `init_distributed` reads torchrun's environment (RANK, WORLD_SIZE,
@@ -216,9 +216,9 @@ def _resume_list(resume, out: Path | None) -> list[Path]:
 def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = None,
         info: DistInfo | None = None, resume: str | Path | None = None, progress: bool = True,
         echo=print) -> dict:
-    """The epoch loop (pmcore.trainspec: frames, log rows, schedule, resume point). Trains
-    `model` in place; checkpoints `last` (every epoch and every train.ckpt_every_steps; the one
-    before is kept as `prev`) and the best train.keep_best by validation minADE6.
+    """Training over pmcore.trainspec.run_epochs (frames, log rows, schedule, resume point).
+    Trains `model` in place; checkpoints `last` (every epoch and every train.ckpt_every_steps;
+    the one before is kept as `prev`) and the best train.keep_best by validation minADE6.
 
     train_loader / val_loader: pmcore.batching.BatchLoader (anything with `.epoch(e)` and len).
     resume: "latest" (the newest intact checkpoint of <out>/checkpoints) or a checkpoint path
@@ -265,7 +265,6 @@ def fit(model, cfg, train_loader, val_loader=None, out_dir: str | Path | None = 
                      evaluate=lambda: evaluate(model, val_loader.epoch(0), cfg, info),
                      save=save, set_lr=lambda lr: set_lr(opt, lr), progress=progress,
                      main=info.main, echo=echo)
-    if info.main:
-        finish_log("pmtorch train", log, out, cfg, echo)
+    finish_log("pmtorch train", log, out, cfg, echo)
     res["best"] = str(best.best) if best is not None and best.best else None
     return res

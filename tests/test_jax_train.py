@@ -100,6 +100,9 @@ def test_resume_equals_straight_run(synthetic_batches, tmp_path):
         return Trainer(build_model(cfg, llm_tensors=random_llm_weights(cfg.llm, 0)), cfg, 2)
 
     straight = fresh()
+    # pmjax.programs: one train step per (model graph, cfg, steps per epoch, mesh)
+    assert fresh().train_step is straight.train_step
+    assert Trainer(straight.model, cfg, 3).train_step is not straight.train_step
     for _ in range(4):
         straight.step(batch, rng)
     first = fresh()

@@ -18,7 +18,8 @@ whose CI tree is tiny's (tiny, demo, pangumotion and its one-layer ablations: on
 compile) and the single-frame presets (cheap compiles). The others (more LLM layers, the AT
 stream, LLaMA, RealMotion) need one three-frame forward + backward compile each (about 40 s of
 CPU here): forward taps in CI, training part under PM_PARITY_FULL=1. Compiles are shared
-through the module-level jit caches of parity.check and parity.train_parts.
+through the module-level jit caches of parity.check and parity.train_parts and through
+pmjax.programs (the optimizer update).
 """
 
 import json

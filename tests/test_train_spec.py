@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from pmcore.config import load_config
-from pmcore.trainspec import (FRAME_KEYS, LOSS_PARTS, TRAIN_ROW, ResumePoint, frames_trained,
-                              lr_at_epoch, next_position, train_row)
+from pmcore.trainspec import (FRAME_KEYS, LOSS_PARTS, TRAIN_ROW, JsonlLog, ResumePoint,
+                              frames_trained, lr_at_epoch, next_position, run_epochs, train_row)
 from torch_fakes import fake_batch
 
 NO_DROPOUT = ["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
@@ -51,6 +51,73 @@ def test_train_row_schema_and_positions():
     assert next_position(2, 4, 4) == (3, 0) and next_position(2, 3, 4) == (2, 3)
     p = ResumePoint(9, 2, 3)
     assert ResumePoint.from_meta(p.meta(data_seed=1, world=2)) == p
+
+
+class _Batches:
+    """3 batches per epoch, batch k of epoch e named "e{e}b{k}" (pmcore.loader's interface)."""
+
+    def __len__(self):
+        return 3
+
+    def epoch(self, e, start=0):
+        return ({"scenario_id": [f"e{e}b{k}"]} for k in range(start, 3))
+
+
+def _drive(tmp_path, point, loss=lambda name: 1.0):
+    """run_epochs over _Batches with recording callables: (result, events, log rows)."""
+    import json
+
+    cfg = load_config("tiny", ["train.epochs=3", "train.log_every=2",
+                               "train.ckpt_every_steps=4", "train.eval_every_epochs=2"])
+    events, log = [], JsonlLog(tmp_path / "log.jsonl")
+    metrics = {"grad_norm": 1.0, **{k: 0.1 for k in LOSS_PARTS}, "minADE6": 2.0, "minFDE6": 3.0}
+
+    def step(batch):
+        events.append(("step", batch["scenario_id"][0]))
+        return {"loss": loss(batch["scenario_id"][0]), **metrics}
+
+    res = run_epochs("t", cfg, _Batches(), _Batches(), point, log,
+                     step=step, evaluate=lambda: {"minADE6": 1.5, "val_loss": 0.5},
+                     save=lambda p, m=None: events.append(("save", p, m is not None)),
+                     set_lr=lambda lr: events.append(("lr", lr)), first_step_note="note",
+                     progress=False, echo=lambda line: events.append(("echo", line)))
+    rows = [json.loads(x) for x in log.path.read_text().splitlines()] if log.path.exists() else []
+    return cfg, res, events, rows
+
+
+def test_one_epoch_loop_steps_logs_checkpoints_and_resumes(tmp_path):
+    """pmcore.trainspec.run_epochs, the loop of both twins' fit: every batch once in order,
+    the epoch's learning rate, train rows at step 1 / every log_every / an epoch's last batch,
+    step checkpoints with the next batch's position, validation at eval_every_epochs and the
+    end (a best-k offer, then the epoch-end checkpoint), and a resumed loop that continues the
+    straight one."""
+    import json
+
+    from pmcore.errors import NonFiniteError
+
+    cfg, res, ev, rows = _drive(tmp_path / "a", ResumePoint())
+    steps = [e[1] for e in ev if e[0] == "step"]
+    assert steps == [f"e{e}b{k}" for e in range(3) for k in range(3)]
+    assert ev[1] == ("echo", "note") and [e for e in ev if e == ("echo", "note")] == [ev[1]]
+    assert [e[1] for e in ev if e[0] == "lr"] == [lr_at_epoch(cfg.train, e) for e in range(3)]
+    saves = [(e[1].step, e[1].epoch, e[1].batch_in_epoch, e[2]) for e in ev if e[0] == "save"]
+    assert saves == [(3, 1, 0, False), (4, 1, 1, False), (6, 2, 0, True), (6, 2, 0, False),
+                     (8, 2, 2, False), (9, 3, 0, True), (9, 3, 0, False)]
+    assert [r["step"] for r in rows if r["split"] == "train"] == [1, 2, 3, 4, 6, 8, 9]
+    assert [(r["step"], r["epoch"]) for r in rows if r["split"] == "val"] == [(6, 1), (9, 2)]
+    assert res == {"step": 9, "epoch": 2, "history": [r for r in rows if r["split"] == "val"],
+                   "complete": False}
+
+    _, res2, ev2, rows2 = _drive(tmp_path / "b", ResumePoint(4, 1, 1))
+    assert [e[1] for e in ev2 if e[0] == "step"] == steps[4:]
+    assert [r["step"] for r in rows2] == [r["step"] for r in rows if r["step"] > 4]
+    assert res2["step"] == 9 and res2["history"] == res["history"]
+
+    with pytest.raises(NonFiniteError, match=r"train step 5.*e1b1"):
+        _drive(tmp_path / "c", ResumePoint(),
+               loss=lambda name: float("nan") if name == "e1b1" else 1.0)
+    logged = (tmp_path / "c" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(x)["step"] for x in logged] == [1, 2, 3, 4]   # nothing of step 5
 
 
 def _smooth_l1(d):
