@@ -150,9 +150,12 @@ def _cmd_train(args, cfg, info) -> int:
         "frozen")
     if info.main:
         write_atomic(out / CONFIG_NAME, json.dumps(config_to_dict(cfg), indent=1))
-    val_loader = _loader(val_ds, cfg, info, False)
-    res = fit(model, cfg, _loader(train_ds, cfg, info, True), val_loader, out, info,
-              resume="latest" if args.resume else None, progress=not args.quiet, echo=say)
+    val_loader, train_loader = _loader(val_ds, cfg, info, False), _loader(train_ds, cfg, info, True)
+    try:
+        res = fit(model, cfg, train_loader, val_loader, out, info,
+                  resume="latest" if args.resume else None, progress=not args.quiet, echo=say)
+    finally:
+        train_loader.close()  # its workers and their shared memory, also after max_steps
     if res["complete"]:
         return 0
     plots = _plots(model, val_loader, out, cfg.eval.plot_scenes, info)  # collective

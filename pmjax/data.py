@@ -30,6 +30,17 @@ def grain_version() -> str:
     return getattr(grain, "__version__", "?")
 
 
+def _wait_for_shm_unlinks() -> None:
+    """Waits until Grain has unlinked the shared-memory blocks of the batches freed so far
+    (Grain unlinks them on one background thread; one queued after them has run when they
+    have)."""
+    from grain._src.python.ipc.shared_memory_array import SharedMemoryArray
+
+    pool = getattr(SharedMemoryArray, "_del_thread_pool", None)
+    if pool is not None:
+        pool.apply(int)
+
+
 class _Record:
     """Record number -> batch (module level so that Grain's workers can unpickle it)."""
 
@@ -72,13 +83,26 @@ class GrainLoader(RunLoader):
         self._start = start
 
     def close(self) -> None:
-        if self._it is not None and hasattr(self._it, "close"):
+        """Stops the workers and releases the shared-memory blocks of the batches Grain still
+        holds. Grain's prefetch thread ends on the StopIteration past the last record, and the
+        exception's traceback keeps that thread's frame, with the last batch it read, in a
+        reference cycle: the collection below frees it (its block is unlinked then) instead
+        of leaving it to the resource tracker's "leaked shared_memory" clean-up at exit."""
+        if self._it is None:
+            return
+        if hasattr(self._it, "close"):
             self._it.close()
         self._it = None
+        if self.num_workers > 0:
+            import gc
+            gc.collect()
+            _wait_for_shm_unlinks()
 
     def __del__(self):
+        # the workers only: no collection or waiting inside a finalizer (close() does those)
         try:
-            self.close()
+            if self._it is not None and hasattr(self._it, "close"):
+                self._it.close()
         except Exception:  # noqa: BLE001 - interpreter shutdown
             pass
 
@@ -98,6 +122,8 @@ class GrainLoader(RunLoader):
             flat = next(self._it)
             self._next += 1
             yield batch_from_flat(flat)
+        if self._next >= self.epochs * len(self.batches):
+            self.close()  # the run's last record: the workers have nothing left to read
 
     # ------------------------------------------------------------------ resume
     def state(self) -> dict:

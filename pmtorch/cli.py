@@ -168,9 +168,12 @@ def _train_locked(args, cfg, out: Path) -> int:
         f"{counts['frozen']:,} frozen")
     if info.main:
         write_atomic(out / CONFIG_NAME, json.dumps(config_to_dict(cfg), indent=1))
-    res = fit(model, cfg, _loader(train_ds, cfg, info, True), _loader(val_ds, cfg, info, False),
-              out, info, resume="latest" if args.resume else None, progress=not args.quiet,
-              echo=say)
+    train_loader = _loader(train_ds, cfg, info, True)
+    try:
+        res = fit(model, cfg, train_loader, _loader(val_ds, cfg, info, False), out, info,
+                  resume="latest" if args.resume else None, progress=not args.quiet, echo=say)
+    finally:
+        train_loader.close()  # its workers and their shared memory, also after max_steps
     if info.world > 1:
         torch.distributed.destroy_process_group()
     if res["complete"] or not info.main:

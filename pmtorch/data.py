@@ -124,6 +124,8 @@ class TorchLoader(RunLoader):
             buf, layout, meta = next(self._it)
             self._next += 1
             yield batch_from_flat((buf.numpy(), layout, meta))
+        if self._next >= self.batches.record_of(self.epochs):
+            self.close()  # the run's last record: the workers have nothing left to read
 
     def state(self) -> dict:
         """JSON: the next record (the sampler's start on resume: `epoch(e, start)` opens the

@@ -92,6 +92,40 @@ def test_grain_state_resumes_mid_epoch(scenes):
     _same(full[4:], rest)
 
 
+_NO_LEAK = """
+import sys
+from pmcore.config import load_config
+from pmcore.dataset import SceneDataset
+from pmjax.data import GrainLoader
+cfg = load_config("tiny", sys.argv[2:])
+ds = SceneDataset(sys.argv[1], cfg.data, split="train")
+loader = GrainLoader(ds, cfg, batch_size=4, seed=0, shuffle=True, rank=0, world=1,
+                     num_workers=1, epochs=1)
+sizes = [b["x_valid"].shape[1] for b in loader.epoch(0)]  # to the run's end, as fit reads it
+print("batches", sizes)
+"""
+
+
+def test_grain_run_releases_its_shared_memory(scenes):
+    """A Grain run with a worker, read to its end as fit reads it and left open, leaves no
+    shared-memory block behind: the interpreter exits without the resource tracker's "leaked
+    shared_memory" warning (the loader closes itself after the run's last record, and its
+    close frees the batch Grain's prefetch thread still holds)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    _, ds, _ = scenes
+    root = Path(ds.path(0)).parents[1]
+    r = subprocess.run([sys.executable, "-c", _NO_LEAK, str(root), *OVERRIDES],
+                       capture_output=True, text=True, timeout=120,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "batches [4, 4, 4]" in r.stdout
+    assert "leaked shared_memory" not in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr, r.stderr[-2000:]
+
+
 @pytest.mark.heavy
 def test_torch_fit_killed_mid_epoch_resumes_exactly(scenes, tmp_path):
     """pmtorch fit on TorchLoader: stopped after 4 of 6 steps (epoch 1, batch 1), resumed from
