@@ -1,5 +1,6 @@
 """`pmcore bench loader`: samples (three-frame clips) per second delivered by each loader, and
-where a sample's time goes.
+where a sample's time goes; `twin_loader` is the same figures for the twin benches' JSON
+(`loader`: the twin's own loader, and its train step fed by it against a resident batch).
 
 Stages, in one process on the same scenes: `npz` (np.load + contract check of the preprocessed
 scenario), `subscenes` (pmcore.dataset.make_subscenes: what every epoch cost before samples
@@ -19,17 +20,27 @@ import os
 import time
 from pathlib import Path
 
-__all__ = ["bench_loader", "format_loader_bench", "add_loader_parser", "run_loader_bench"]
+__all__ = ["bench_loader", "format_loader_bench", "add_loader_parser", "run_loader_bench",
+           "twin_loader", "fed_vs_resident", "sample_stages", "train_step_overhead"]
 
 LOADERS = ("threads", "grain", "torch")
 
 
-def _stage_times(ds, cfg, count: int) -> dict:
+def _scenes(ds, count: int):
+    """(the SceneDataset under `ds`, the indices of its first `count` items): a
+    pmbench.batches.CycledDataset (the twin benches' anchor scenes) maps to the scenes it
+    cycles."""
+    base = getattr(ds, "dataset", ds)
+    order = getattr(ds, "order", None) or list(range(len(base)))
+    return base, [order[i % len(order)] for i in range(min(count, len(ds)))]
+
+
+def _stage_times(ds, cfg, count: int, batch: int | None = None) -> dict:
     from pmcore.batching import collate_flat
     from pmcore.dataset import load_scenario_npz, make_subscenes
     from pmcore.samplefile import read_sample
 
-    idx = list(range(min(count, len(ds))))
+    ds, idx = _scenes(ds, count)
     out = {}
     t0 = time.perf_counter()
     scenarios = [load_scenario_npz(ds.path(i)) for i in idx]
@@ -41,16 +52,24 @@ def _stage_times(ds, cfg, count: int) -> dict:
         t0 = time.perf_counter()
         built = [read_sample(ds._entries[i]["sample"]) for i in idx]
         out["read"] = (time.perf_counter() - t0) / len(idx)
-    B = cfg.data.batch_size
+    B = batch or cfg.data.batch_size
+    built = built * -(-B // len(built))         # at least one batch
     t0 = time.perf_counter()
     for k in range(0, len(built) - B + 1, B):
         collate_flat(built[k:k + B], cfg)
-    out["collate"] = (time.perf_counter() - t0) / max(1, len(built) // B * B)
+    out["collate"] = (time.perf_counter() - t0) / (len(built) // B * B)
     return {k: v * 1e3 for k, v in out.items()}
 
 
-def _make(kind: str, ds, cfg, workers: int, epochs: int):
-    kw = dict(batch_size=cfg.data.batch_size, seed=0, shuffle=True, num_workers=workers)
+def sample_stages(source: str) -> tuple[str, ...]:
+    """The stages of `_stage_times` a loader runs per sample: a built sample is read and
+    collated; without built samples (`source` "scenarios") the scenario is read and its
+    sub-scenes built first."""
+    return ("read", "collate") if source == "samples" else ("npz", "subscenes", "collate")
+
+
+def _make(kind: str, ds, cfg, workers: int, epochs: int, batch: int | None = None):
+    kw = dict(batch_size=batch or cfg.data.batch_size, seed=0, shuffle=True, num_workers=workers)
     if kind == "threads":
         from pmcore.batching import BatchLoader
         return BatchLoader(ds, cfg, **kw)
@@ -61,8 +80,8 @@ def _make(kind: str, ds, cfg, workers: int, epochs: int):
     return TorchLoader(ds, cfg, epochs=epochs, **kw)
 
 
-def _rate(kind: str, ds, cfg, workers: int, epochs: int) -> dict:
-    loader = _make(kind, ds, cfg, workers, epochs + 1)
+def _rate_of(loader, epochs: int) -> dict:
+    """Epoch 0 untimed (the workers' start-up), then `epochs` epochs timed."""
     t0 = time.perf_counter()
     for _ in loader.epoch(0):
         pass
@@ -72,18 +91,80 @@ def _rate(kind: str, ds, cfg, workers: int, epochs: int) -> dict:
         for b in loader.epoch(e):
             n += b["x_valid"].shape[1]
     t2 = time.perf_counter()
+    return {"samples_per_s": n / (t2 - t1), "first_epoch_s": t1 - t0, "samples": n}
+
+
+def _rate(kind: str, ds, cfg, workers: int, epochs: int) -> dict:
+    loader = _make(kind, ds, cfg, workers, epochs + 1)
+    res = _rate_of(loader, epochs)
     if hasattr(loader, "close"):
         loader.close()
-    return {"samples_per_s": n / (t2 - t1), "first_epoch_s": t1 - t0, "samples": n}
+    return res
+
+
+def _shape(batch: dict) -> tuple[int, int, int]:
+    """(B, N, M) of a collated batch: one compiled shape of the pmjax train step."""
+    return batch["x_valid"].shape[1], batch["x_valid"].shape[2], batch["lane_valid"].shape[2]
+
+
+def fed_vs_resident(step, resident: dict, feed, steps: int, blocks: int) -> dict:
+    """Train steps fed by a loader against steps on one resident batch, in alternating blocks
+    of `steps` (same process, same step): the median step time of each and their ratio.
+    step(batch): one train step on a host batch, blocked until done; feed: an iterator of the
+    loader's batches (the time to hand one over is part of its step)."""
+    import statistics
+
+    step(resident)                                       # warm-up (and compile)
+    times: dict = {"resident": [], "loader": []}
+    for _ in range(blocks):
+        for kind in ("resident", "loader"):
+            for _ in range(steps):
+                t0 = time.perf_counter()
+                step(resident if kind == "resident" else next(feed))
+                times[kind].append(time.perf_counter() - t0)
+    med = {k: statistics.median(v) for k, v in times.items()}
+    return {"steps_each": len(times["loader"]), "resident_step_s": med["resident"],
+            "loader_step_s": med["loader"], "loader_over_resident": med["loader"] / med["resident"]}
+
+
+def twin_loader(kind: str, ds, cfg, batch: int, workers: int | None = None, epochs: int = 2,
+                step=None, resident: dict | None = None, steps: int = 2,
+                blocks: int = 2) -> dict:
+    """A twin bench's "loader" report: its own loader (`kind` "grain": pmjax.data.GrainLoader,
+    "torch": pmtorch.data.TorchLoader) at `workers` (default data.num_workers) over `ds`:
+    samples_per_s (`epochs` epochs after an untimed first), the per-stage ms per sample of
+    `pmcore bench loader` and `sample_ms`, their sum over the stages the loader runs
+    (sample_stages). With `step` and `resident`: "train_step", fed_vs_resident on the same
+    loader's later batches of the resident batch's padded shape (one compiled shape; None when
+    none came in 64 epochs)."""
+    workers = cfg.data.num_workers if workers is None else int(workers)
+    feed_epochs = 64 if step is not None else 0
+    loader = _make(kind, ds, cfg, workers, epochs + 1 + feed_epochs, batch)
+    try:
+        res = {"kind": kind, "workers": workers, "batch": batch, "epochs_timed": epochs,
+               **_rate_of(loader, epochs)}
+        source = getattr(_scenes(ds, 1)[0], "source", "scenarios")
+        stages = _stage_times(ds, cfg, 64, batch)
+        res.update(source=source, stage_ms_per_sample=stages,
+                   sample_ms=sum(stages[k] for k in sample_stages(source)))
+        if step is not None and resident is not None:
+            want = _shape(resident)
+            feed = (b for e in range(epochs + 1, epochs + 1 + feed_epochs)
+                    for b in loader.epoch(e) if _shape(b) == want)
+            try:
+                res["train_step"] = fed_vs_resident(step, resident, feed, steps, blocks)
+            except StopIteration:
+                res["train_step"] = None
+    finally:
+        if hasattr(loader, "close"):
+            loader.close()
+    return res
 
 
 def train_step_overhead(ds, cfg, workers: int, steps: int, blocks: int = 4) -> dict:
     """pmjax train steps fed by GrainLoader (`workers` processes) against steps on one resident
-    batch, in alternating blocks of `steps` (same process, same compiled step): the median
-    step time of each and their ratio. The loader's batches are padded to the resident batch's
-    shape (one compile): only the loader's cost differs."""
-    import statistics
-
+    batch (fed_vs_resident, blocks of `steps`). The loader's batches of the resident batch's
+    padded shape are used (one compile): only the loader's cost differs."""
     import jax
 
     from pmjax.data import GrainLoader
@@ -93,27 +174,19 @@ def train_step_overhead(ds, cfg, workers: int, steps: int, blocks: int = 4) -> d
     loader = GrainLoader(ds, cfg, seed=0, shuffle=True, rank=0, world=1, num_workers=workers,
                          epochs=10_000)
     resident = next(iter(loader.epoch(0)))
-    shape = (resident["x_valid"].shape[2], resident["lane_valid"].shape[2])
     trainer = Trainer(build_model(cfg, seed=0), cfg, len(loader))
     rng = jax.random.key(0, impl="rbg")
-    jax.block_until_ready(trainer.step(resident, rng))      # compile
-    feed = (b for e in range(1, 10_000) for b in loader.epoch(e)
-            if (b["x_valid"].shape[2], b["lane_valid"].shape[2]) == shape)
-    times = {"resident": [], "loader": []}
-    for _ in range(blocks):
-        for kind in ("resident", "loader"):
-            for _ in range(steps):
-                t0 = time.perf_counter()
-                batch = resident if kind == "resident" else next(feed)
-                trainer.state, metrics = trainer.train_step(
-                    trainer.state, shard_batch(batch, trainer.mesh), rng)
-                jax.block_until_ready(metrics)
-                times[kind].append(time.perf_counter() - t0)
-    loader.close()
-    med = {k: statistics.median(v) for k, v in times.items()}
-    return {"workers": workers, "steps_each": len(times["loader"]),
-            "resident_step_s": med["resident"], "loader_step_s": med["loader"],
-            "loader_over_resident": med["loader"] / med["resident"]}
+
+    def step(batch):
+        trainer.state, metrics = trainer.train_step(trainer.state,
+                                                    shard_batch(batch, trainer.mesh), rng)
+        jax.block_until_ready(metrics)
+
+    feed = (b for e in range(1, 10_000) for b in loader.epoch(e) if _shape(b) == _shape(resident))
+    try:
+        return {"workers": workers, **fed_vs_resident(step, resident, feed, steps, blocks)}
+    finally:
+        loader.close()
 
 
 def bench_loader(data: str | Path, config: str = "demo", workers: int = 2,

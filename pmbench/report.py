@@ -75,12 +75,14 @@ def run_metadata(cfg: Config, batch: int, steps: int, source: str, arrays: dict,
 def twin_report(cfg: Config, *, batch: int, steps: int, source: str, batch_np: dict,
                 load_start: float, t_start: float, train: dict, infer_ms: float,
                 stream_ms: float, llm: dict, llm_way: str, loader: dict, matmul: dict,
-                framework: str, paired: dict | None = None, extra: dict | None = None) -> dict:
+                framework: str, paired: dict | None = None, extra: dict | None = None,
+                own_loader: dict | None = None) -> dict:
     """The bench report of either twin (BENCH_KEYS first), from the parts the twin measured.
 
     train: {"median_s", "compile_s"} of the train step; infer_ms / stream_ms: the batch-1
     latencies; llm: the LLM block bench ({way: {"gflops_per_s", "useful_gflops_per_s"}}),
     `llm_way` the path the model uses; loader: pmbench.batches.loader_throughput's result;
+    own_loader: the report's "loader", pmbench.loader.twin_loader's (the twin's own loader);
     matmul: {"n", "gflops_per_s", "bf16_n", "bf16_gflops_per_s"}; framework: "jax x.y" /
     "torch x.y"; extra: the twin's own keys (after the shared ones, before the run metadata
     of `run_metadata`); paired: the report's "paired_latency" when a baseline was timed.
@@ -102,6 +104,7 @@ def twin_report(cfg: Config, *, batch: int, steps: int, source: str, batch_np: d
         "tokens_padded_fraction": tokens_padded_fraction(batch_np),
         "loader_samples_per_s": loader["samples_per_s"],
         "loader_shapes": loader["shapes"],
+        **({"loader": own_loader} if own_loader is not None else {}),
         "framework": framework,
         **(extra or {}),
         **run_metadata(cfg, batch, steps, source, batch_np, load_start, t_start),

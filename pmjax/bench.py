@@ -19,7 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from pmbench import batches as bb, goals as gl, report as rp, timing as tm
+from pmbench import batches as bb, goals as gl, loader as bl, report as rp, timing as tm
 from pmcore.batching import pack_size
 from pmcore.contract import frame, model_arrays
 
@@ -167,8 +167,9 @@ def compiled_shapes(jitted) -> int | None:
 
 
 def _train(model, cfg, batch: dict, repeat: int, prng_impl=None) -> dict:
-    """Times pmjax.train.Trainer's jitted step on `batch` (its state is donated, so the trained
-    model comes back as "model"): {"median_s", "compile_s", "shapes", "model"}."""
+    """Times pmjax.train.Trainer's jitted step on `batch`: {"median_s", "compile_s", "shapes",
+    "step" (one more step on a host batch, blocked), "trainer"}. Its state is donated: the
+    trained model is `trainer.model` after the last step."""
     from .train import Trainer, shard_batch
 
     trainer = Trainer(model, cfg, steps_per_epoch=1)
@@ -179,13 +180,14 @@ def _train(model, cfg, batch: dict, repeat: int, prng_impl=None) -> dict:
     _block(metrics)
     first = time.perf_counter() - t0
 
-    def run():
+    def run(arrays=arrays):
         trainer.state, m = trainer.train_step(trainer.state, arrays, key)
         _block(m)
 
     t = tm.time_calls(run, repeat, warmup=1)
     return {"median_s": t["median_s"], "compile_s": max(0.0, first - t["median_s"]),
-            "shapes": compiled_shapes(trainer.train_step), "model": trainer.model}
+            "shapes": compiled_shapes(trainer.train_step), "trainer": trainer,
+            "step": lambda host: run(shard_batch(host, None))}
 
 
 def stream_latency(cfgs, repeat: int, variants=None) -> dict:
@@ -250,7 +252,12 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         store_frozen(model.llm, jnp.bfloat16)
     repeat = max(1, steps)
     train = _train(model, cfg, batch_np, repeat, prng_impl)
-    model = train["model"]
+    # GrainLoader at data.num_workers (in this process under quick), and the train step fed by
+    # it against the resident batch (pmbench.loader.twin_loader)
+    own_loader = bl.twin_loader("grain", dataset, cfg, batch, 0 if quick else None,
+                                1 if quick else 2, train["step"], batch_np,
+                                1 if quick else max(1, repeat // 4), 1 if quick else 2)
+    model = train["trainer"].model
     one = {k: v[:, :1] for k, v in arrays.items()}
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
     paired = None if latency_baseline is None else \
@@ -271,5 +278,5 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     return rp.twin_report(cfg, batch=batch, steps=repeat, source=source, batch_np=batch_np,
                           load_start=load0, t_start=t_start, train=train, infer_ms=infer_ms,
                           stream_ms=stream_ms, llm=llm, llm_way=way, loader=loader,
-                          matmul=matmul, framework=f"jax {jax.__version__}", paired=paired,
-                          extra=extra)
+                          own_loader=own_loader, matmul=matmul,
+                          framework=f"jax {jax.__version__}", paired=paired, extra=extra)

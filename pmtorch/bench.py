@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 import torch
 
-from pmbench import batches as bb, goals as gl, report as rp, timing as tm
+from pmbench import batches as bb, goals as gl, loader as bl, report as rp, timing as tm
 from pmcore.contract import frame, model_arrays
 
 from .model import build_model, to_tensors
@@ -324,6 +324,12 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     repeat = max(1, steps)
 
     train_t = tm.time_calls(lambda: train_step(runner, opt, arrays_batch, cfg), repeat)
+    # TorchLoader at data.num_workers (in this process under quick), and the train step fed by
+    # it against the resident batch (pmbench.loader.twin_loader)
+    own_loader = bl.twin_loader("torch", dataset, cfg, batch, 0 if quick else None,
+                                1 if quick else 2, lambda b: train_step(runner, opt, b, cfg),
+                                arrays_batch, 1 if quick else max(1, repeat // 4),
+                                1 if quick else 2)
     one = {k: v[:, :1] for k, v in arrays.items()}                       # batch 1, first scene
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
     paired = None if latency_baseline is None else \
@@ -340,6 +346,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
                           batch_np=arrays_batch, load_start=load0, t_start=t_start,
                           train={"median_s": train_t["median_s"], "compile_s": 0.0},
                           infer_ms=infer_ms, stream_ms=stream_ms, llm=llm, llm_way=way,
-                          loader=loader, matmul=matmul, framework=f"torch {torch.__version__}",
+                          loader=loader, own_loader=own_loader, matmul=matmul,
+                          framework=f"torch {torch.__version__}",
                           paired=paired, extra={"compile_note": "torch eager: nothing is compiled",
                                                 "threads": threads, "malloc": malloc})

@@ -50,6 +50,24 @@ def _check_report(r: dict, compiled: bool):
     assert r["pack_encoders"] is load_config(r["config"]).model.pack_encoders   # what ran
 
 
+def _check_loader(r: dict, kind: str, samples: int):
+    """The bench's `loader` block (pmbench.loader.twin_loader): the twin's own loader's rate,
+    the per-stage times of a sample and the fed-vs-resident train step, all measured."""
+    from pmbench.loader import sample_stages
+
+    lo = r["loader"]
+    assert (lo["kind"], lo["workers"], lo["batch"]) == (kind, 0, r["batch"])
+    assert lo["samples"] == samples and lo["samples_per_s"] > 0 and lo["first_epoch_s"] > 0
+    st = lo["stage_ms_per_sample"]
+    assert lo["source"] == "samples" and set(st) == {"npz", "subscenes", "read", "collate"}
+    assert all(v > 0 for v in st.values()), st
+    assert sample_stages("samples") == ("read", "collate")
+    assert abs(lo["sample_ms"] - (st["read"] + st["collate"])) < 1e-9
+    t = lo["train_step"]
+    assert t["steps_each"] == 1 and t["resident_step_s"] > 0 and t["loader_step_s"] > 0
+    assert abs(t["loader_over_resident"] - t["loader_step_s"] / t["resident_step_s"]) < 1e-9
+
+
 # ------------------------------------------------------------------ pmbench (framework-free)
 def test_llm_flops_matches_hand_count():
     llm = load_config("pangumotion").llm
@@ -288,6 +306,7 @@ def test_torch_run_bench_tiny():
     r = run_bench(_tiny(SMALL, pack_tokens=True), batch=2, steps=1, synthetic=2, quick=True,
                   latency_baseline=base)
     _check_report(r, compiled=False)
+    _check_loader(r, "torch", samples=2)
     assert r["pack_tokens"] and "fast_packed" in r["llm_block"]
     p = r["paired_latency"]
     assert p["config"] == "tiny" and p["pairs"] == 1
@@ -310,6 +329,7 @@ def test_jax_run_bench_tiny():
     r = run_bench(_tiny(SMALL), batch=2, steps=1, synthetic=2, quick=True, prng_impl="rbg",
                   latency_baseline=base)
     _check_report(r, compiled=True)
+    _check_loader(r, "grain", samples=2)
     p = r["paired_latency"]
     assert p["config"] == "tiny" and p["pairs"] == 1
     assert all(p[k] > 0 for k in ("infer_ms_p50", "baseline_infer_ms_p50", "latency_ratio_p50",
