@@ -107,14 +107,17 @@ def _shape(batch: dict) -> tuple[int, int, int]:
     return batch["x_valid"].shape[1], batch["x_valid"].shape[2], batch["lane_valid"].shape[2]
 
 
-def fed_vs_resident(step, resident: dict, feed, steps: int, blocks: int) -> dict:
+def fed_vs_resident(step, resident: dict, feed, steps: int, blocks: int,
+                    warmup: int = 1) -> dict:
     """Train steps fed by a loader against steps on one resident batch, in alternating blocks
     of `steps` (same process, same step): the median step time of each and their ratio.
     step(batch): one train step on a host batch, blocked until done; feed: an iterator of the
-    loader's batches (the time to hand one over is part of its step)."""
+    loader's batches (the time to hand one over is part of its step); `warmup` untimed steps
+    on the resident batch first (the compile)."""
     import statistics
 
-    step(resident)                                       # warm-up (and compile)
+    for _ in range(warmup):
+        step(resident)
     times: dict = {"resident": [], "loader": []}
     for _ in range(blocks):
         for kind in ("resident", "loader"):
@@ -152,7 +155,8 @@ def twin_loader(kind: str, ds, cfg, batch: int, workers: int | None = None, epoc
             feed = (b for e in range(epochs + 1, epochs + 1 + feed_epochs)
                     for b in loader.epoch(e) if _shape(b) == want)
             try:
-                res["train_step"] = fed_vs_resident(step, resident, feed, steps, blocks)
+                # the bench's step has run on the resident batch already: no warm-up
+                res["train_step"] = fed_vs_resident(step, resident, feed, steps, blocks, 0)
             except StopIteration:
                 res["train_step"] = None
     finally:

@@ -256,7 +256,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     # it against the resident batch (pmbench.loader.twin_loader)
     own_loader = bl.twin_loader("grain", dataset, cfg, batch, 0 if quick else None,
                                 1 if quick else 2, train["step"], batch_np,
-                                1 if quick else max(1, repeat // 4), 1 if quick else 2)
+                                1 if quick else max(1, repeat // 8), 1 if quick else 2)
     model = train["trainer"].model
     one = {k: v[:, :1] for k, v in arrays.items()}
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))

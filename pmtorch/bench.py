@@ -328,7 +328,7 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     # it against the resident batch (pmbench.loader.twin_loader)
     own_loader = bl.twin_loader("torch", dataset, cfg, batch, 0 if quick else None,
                                 1 if quick else 2, lambda b: train_step(runner, opt, b, cfg),
-                                arrays_batch, 1 if quick else max(1, repeat // 4),
+                                arrays_batch, 1 if quick else max(1, repeat // 8),
                                 1 if quick else 2)
     one = {k: v[:, :1] for k, v in arrays.items()}                       # batch 1, first scene
     infer_ms, stream_ms = _latency(model, one, 1 if quick else max(repeat, 5))
