@@ -6,6 +6,8 @@ Shape letters: B batch, S tokens, H hidden (llm.hidden_size). Every array here i
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -80,7 +82,9 @@ class LLMStack(nnx.Module):
     def __init__(self, cfg: LLMConfig, *, rngs: nnx.Rngs):
         self.layers = nnx.List([DecoderLayer(cfg, rngs=rngs) for _ in cfg.layers])
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_eps)
-        self.cfg = cfg
+        # where the frozen weights come from is not part of the program: jit caches key on the
+        # module graph, so models that differ only in their weights' source share compiles
+        self.cfg = dataclasses.replace(cfg, weights="", allow_random=False)
         self.compute_dtype = cfg.compute_dtype
         _freeze_all(self)
         if cfg.compute_dtype == "bfloat16":

@@ -25,9 +25,7 @@ BF16_REL = 3e-2
 
 # XLA compiles the tiny train step for minutes on 2 busy cores; the run_bench tests use one
 # sub-scene, one agent level and one block per stage (every module kind is still there).
-SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_dims=[32]",
-         "model.agent_depths=[1]", "model.agent_heads=[4]", "model.agent_kernels=[3]",
-         "model.interaction_blocks=1")
+from small_trees import ONE_FRAME as SMALL  # noqa: E402
 
 
 def _tiny(overrides=(), **llm):

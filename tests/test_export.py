@@ -16,6 +16,7 @@ import pytest
 from pmcore.config import load_config
 from pmcore.online import OnlineScene
 from pmcore.replay import read_observations
+from small_trees import ONE_BLOCK
 
 SAMPLES = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
 SID = "00a0ec58-1fb9-4a2b-bfd7-f4e5da7a9eff"  # val: 23-27 agents, 63 lanes
@@ -141,9 +142,12 @@ def _check_jax(cfg_name, tmp_path, overrides=(), cli=False, capsys=None):
     return errs
 
 
+# tiny with one block per stage and one agent level (every module kind and all three frames
+# kept): the exporter traces each op of both graphs, so this halves the CI export (about 40 s
+# instead of 90 s on 2 CPUs); the presets at their own depth are exported below (heavy).
 def test_pmtorch_export_tiny(tmp_path, capsys):
     """`pmtorch export` without --ckpt: dynamic N / M, ONNX Runtime == pmtorch over a stream."""
-    _check_onnx("tiny", tmp_path, cli=True, capsys=capsys)
+    _check_onnx("tiny", tmp_path, ONE_BLOCK, cli=True, capsys=capsys)
 
 
 @pytest.mark.heavy   # a third compile of tiny's step in a fresh process (about 2 min on 2 CPUs)
@@ -154,6 +158,7 @@ def test_pmjax_export_tiny(tmp_path, capsys):
 
 @pytest.mark.heavy
 @pytest.mark.parametrize("name,overrides", [
+    ("tiny", ()),
     ("realmotion", ()),
     # full width, random frozen weights (no Pangu weights file here); the preset's
     # llm.pack_tokens is on and the export runs the padded grid

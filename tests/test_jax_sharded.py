@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from small_trees import ONE_BLOCK
 from test_jax_train import OVERRIDES
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -63,7 +64,7 @@ def test_two_device_step_equals_single_device():
     env = dict(os.environ)
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
     env["JAX_PLATFORMS"] = "cpu"
-    args = OVERRIDES
+    args = [*OVERRIDES, *ONE_BLOCK]   # one block per stage: half the compiles
     r = subprocess.run([sys.executable, "-c", SHARDED, *args], cwd=ROOT, env=env,
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-4000:]

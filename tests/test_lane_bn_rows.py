@@ -13,6 +13,7 @@ import torch
 from pmcore.config import ConfigError, load_config
 from pmcore.masks import lane_bn_mask
 from pmjax.testing import random_batch
+from small_trees import ONE_FRAME
 
 LANE_FIELDS = ("lane_positions", "lane_centers", "lane_angles", "lane_valid", "lane_key_valid")
 
@@ -145,7 +146,8 @@ def test_jax_train_step_independent_of_lane_padding():
     from parity.check import build_pair, parity_config
     from pmjax.loss import clip_loss
 
-    cfg = parity_config(load_config("tiny"))
+    # one frame, one block per stage: the lane encoder and its BatchNorm rows are all there
+    cfg = parity_config(load_config("tiny", list(ONE_FRAME)))
     batch = random_batch(cfg, B=2, seed=3)
     _, j = build_pair(cfg, seed=0)
 

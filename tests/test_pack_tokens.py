@@ -120,7 +120,11 @@ def test_presets_pack_by_default():
             assert cfg.llm.pack_tokens is (name not in ("tiny", "demo")), name
 
 
-@pytest.mark.parametrize("twin", ["torch", "jax"])
+# pmjax's packed block is checked against its reference block in tests/test_fast_paths.py
+# (values and input gradients at every packed size) and its model-level taps against pmtorch's
+# packed model in tests/test_parity_check.py: the whole-model jax comparison (two train-clip
+# compiles, about 2 min of CPU on 2 cores) re-proves those and runs under PM_FULL=1.
+@pytest.mark.parametrize("twin", ["torch", pytest.param("jax", marks=pytest.mark.heavy)])
 def test_packed_is_the_padded_model(twin):
     padded, packed = _cfg(False), _cfg(True)
     batch = _batch(padded)

@@ -17,9 +17,7 @@ from pmbench import report as rp
 from pmcore.config import load_config
 
 # One sub-scene, one agent level, one block per stage: the jax child's XLA compiles stay short.
-SMALL = ("data.split_points=[50]", "model.encoder_depth=1", "model.agent_dims=[32]",
-         "model.agent_depths=[1]", "model.agent_heads=[4]", "model.agent_kernels=[3]",
-         "model.interaction_blocks=1")
+from small_trees import ONE_FRAME as SMALL  # noqa: E402
 # compile-time XLA flags and rbg dropout keys (about 3x faster train-step compile), as the
 # pmjax tests use; the children inherit the environment.
 from conftest import TEST_XLA_FLAGS as XLA_FAST  # noqa: E402  (the suite-wide fast-compile flags)
