@@ -288,7 +288,7 @@ def _one_process(args):
 def _passive_openmp() -> None:
     """OMP_WAIT_POLICY=PASSIVE unless it is set, while torch (and with it OpenMP, which reads
     the variable once) is not imported yet: waiting OpenMP threads sleep instead of spinning,
-    so a team of every core no longer loses its parallel regions to the batch loader's thread
+    so a team of every core does not lose its parallel regions to the batch loader's thread
     or other processes (pmtorch.device.cpu_threads)."""
     if "torch" not in sys.modules:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -256,7 +256,7 @@ def test_jax_model_need_memory_false_same_heads(pack):
     from pmcore.contract import frame, model_arrays
     from pmjax.model import build_model
 
-    cfg = _tiny(["model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
+    cfg = _tiny([*SMALL, "model.dropout=0.0", "model.attn_dropout=0.0", "model.drop_path=0.0",
                  "model.agent_drop_path=0.0"], pack_tokens=pack, layers=[0, 1])
     model = build_model(cfg, seed=0)
     f = {k: jnp.asarray(v) for k, v in frame(model_arrays(bb.wide_batch(cfg, 3)), 0).items()}

@@ -1,5 +1,5 @@
 """pmbench.batches: the scratch folders of the bench datasets are removed when the process exits
-(every bench run used to leave one behind in the temporary directory)."""
+(a bench run leaves nothing behind in the temporary directory)."""
 
 import os
 import subprocess

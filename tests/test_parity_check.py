@@ -206,8 +206,10 @@ def test_cli_exit_codes_and_json(tmp_path, capsys):
 
 
 def test_cli_several_presets_both_directions(tmp_path, capsys):
+    """Two presets whose CI-width forward is the one test_every_preset_passes compiled (tiny's
+    tree): the sweep's lines, JSON and exit codes, without compiles of their own."""
     out = tmp_path / "all.json"
-    rc = main(["check", "--config", "tiny", "realmotion_i", "--direction", "both", "--width",
+    rc = main(["check", "--config", "tiny", "demo", "--direction", "both", "--width",
                "ci", "--forward-only", "--json", str(out)])
     lines = capsys.readouterr().out.strip().splitlines()
     assert rc == 0, "\n".join(lines)
@@ -215,10 +217,10 @@ def test_cli_several_presets_both_directions(tmp_path, capsys):
     assert lines[0].split()[:3] == ["tiny", "torch2jax", "ci"] and " ok " in lines[0]
     rep = json.loads(out.read_text())
     assert rep["ok"] and [(c["config"], c["direction"]) for c in rep["checks"]] == [
-        ("tiny", "torch2jax"), ("tiny", "jax2torch"), ("realmotion_i", "torch2jax"),
-        ("realmotion_i", "jax2torch")]
+        ("tiny", "torch2jax"), ("tiny", "jax2torch"), ("demo", "torch2jax"),
+        ("demo", "jax2torch")]
     # a failing row fails the sweep and is named on its line
-    rc = main(["check", "--config", "tiny", "realmotion_i", "--width", "ci", "--forward-only",
+    rc = main(["check", "--config", "tiny", "demo", "--width", "ci", "--forward-only",
                "--tol", "frame0/blocks.0=1e-18"])
     lines = capsys.readouterr().out.strip().splitlines()
     assert rc == 1 and "first frame0/blocks.0;" in lines[0] and lines[-1].startswith("FAILED: 0 of 2")
