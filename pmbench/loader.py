@@ -86,11 +86,12 @@ def _rate_of(loader, epochs: int) -> dict:
     for _ in loader.epoch(0):
         pass
     t1 = time.perf_counter()
-    n = 0
+    n, t2, b = 0, t1, None
     for e in range(1, epochs + 1):
         for b in loader.epoch(e):
             n += b["x_valid"].shape[1]
-    t2 = time.perf_counter()
+            t2 = time.perf_counter()   # at the last batch: not the workers' shut-down after it
+    del b
     return {"samples_per_s": n / (t2 - t1), "first_epoch_s": t1 - t0, "samples": n}
 
 

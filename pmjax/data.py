@@ -87,10 +87,10 @@ class GrainLoader(RunLoader):
         holds. Grain's prefetch thread ends on the StopIteration past the last record, and the
         exception's traceback keeps that thread's frame, with the last batch it read, in a
         reference cycle: the collection below frees it (its block is unlinked then) instead
-        of leaving it to the resource tracker's "leaked shared_memory" clean-up at exit."""
-        if self._it is None:
-            return
-        if hasattr(self._it, "close"):
+        of leaving it to the resource tracker's "leaked shared_memory" clean-up at exit.
+        Safe to call again: a later call (after the caller dropped the batches it kept) waits
+        for their blocks too."""
+        if self._it is not None and hasattr(self._it, "close"):
             self._it.close()
         self._it = None
         if self.num_workers > 0:
