@@ -3,9 +3,9 @@ where a sample's time goes; `twin_loader` is the same figures for the twin bench
 (`loader`: the twin's own loader, and its train step fed by it against a resident batch).
 
 Stages, in one process on the same scenes: `npz` (np.load + contract check of the preprocessed
-scenario), `subscenes` (pmcore.dataset.make_subscenes: what every epoch cost before samples
-were built at preprocessing time), `read` (pmcore.samplefile.read_sample of the built sample:
-what a sample costs now), `collate` (pmcore.batching.collate_flat per sample). Loaders:
+scenario), `subscenes` (pmcore.dataset.make_subscenes: what a sample costs every epoch
+without the samples built at preprocessing time), `read` (pmcore.samplefile.read_sample of
+the built sample: what a sample costs with them), `collate` (pmcore.batching.collate_flat per sample). Loaders:
 pmcore.batching.BatchLoader (threads), pmjax.data.GrainLoader and pmtorch.data.TorchLoader
 (worker processes), each at 0 workers and at W; the workers' start-up is timed apart from the
 steady rate (the first epoch is not counted). The runs of one call are interleaved (loader by

@@ -30,7 +30,7 @@ SLOW_MODULES = ("test_parity_check.py", "test_upstream_reference.py", "test_jax_
                 "test_jax_train.py",
                 "test_bench.py", "test_jax_model.py", "test_torch_train.py",
                 "test_parity_presets.py", "test_bf16_metrics.py", "test_torch_cli.py",
-                "test_parity_upstream.py", "test_faults.py")
+                "test_parity_upstream.py", "test_resume_faults.py")
 MAX_WORKERS = 4
 WORKER_MEMORY_GB = 5   # a worker's peak RSS is ~4 GB (full-size models, DDP children)
 
