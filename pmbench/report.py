@@ -170,6 +170,8 @@ def bench_cli(args, run_bench) -> int:
         extra["threads"] = args.threads
     if getattr(args, "latency", False):
         extra["latency"] = True
+    elif getattr(args, "device", None):
+        extra["device"] = args.device      # pmtorch: where the model's timings run
     if getattr(args, "latency_baseline", None):
         base = load_config(args.latency_baseline, args.latency_baseline_set)
         if base.data != cfg.data:

@@ -8,6 +8,10 @@ ANCHORS.md (three labelled real samples repeated [0, 1, 2, 0, 1, 2, 0, 1]).
 Method (as ANCHORS.md): 2 warm-up calls, then the median of `steps` calls; the train step is
 pmtorch.train.train_step (zero_grad, clip loss over G frames, backward, clip, AdamW step).
 torch runs eagerly, so compile_s is 0 (`compile_note` says so).
+
+device (`pmtorch bench --device`, default cpu): where the train step, the latency calls and the
+frozen block's timing run (each timed call ends with the device synchronised); the matmul probe
+and the loader figures are the host CPU's.
 """
 
 from __future__ import annotations
@@ -61,15 +65,36 @@ def matmul_gflops(n: int = 2048, dtype=torch.float32, repeat: int = 10) -> float
     return 2.0 * n ** 3 / t / 1e9
 
 
-def _llm_input(cfg, frame_arrays: dict, seed: int = 0):
+def _llm_input(cfg, frame_arrays: dict, seed: int = 0, device="cpu"):
     """A (B, S, H) input with the frame's token validity (B, S) for the LLM block alone."""
     kv = np.concatenate([frame_arrays["x_key_valid"], frame_arrays["lane_key_valid"]], 1)
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=g)
-    return x, torch.from_numpy(kv)
+    return x.to(device), torch.from_numpy(kv).to(device)
 
 
-def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> dict:
+def synchronize(device) -> None:
+    """Waits for the work queued on `device` (CUDA, Ascend NPU); nothing on the CPU."""
+    kind = torch.device(device).type
+    if kind == "cuda":
+        torch.cuda.synchronize(device)
+    elif kind == "npu":
+        torch.npu.synchronize(device)
+
+
+def _synced(fn, device):
+    """fn, then the device synchronised: a timed call ends when its work has."""
+    if torch.device(device).type == "cpu":
+        return fn
+
+    def call():
+        fn()
+        synchronize(device)
+    return call
+
+
+def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None,
+                    device="cpu") -> dict:
     """Times the frozen block alone (no grad) on a frame's token grid, two ways: the reference
     LLMStack on the padded grid and pmtorch.fast's packed forward (bf16 by autocast).
 
@@ -78,7 +103,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
     """
     from .device import llm_autocast
 
-    x, kv = _llm_input(cfg, frame_arrays)
+    x, kv = _llm_input(cfg, frame_arrays, device=device)
     B, S = kv.shape
     per_scene = kv.sum(1).long()
     T = int(per_scene.sum())
@@ -86,14 +111,14 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
     stack = model.llm
 
     def base():  # LLMStack's own forward (layers, then the unit norm), whatever pack_tokens says
-        with llm_autocast("cpu", cfg.llm.compute_dtype):
+        with llm_autocast(device, cfg.llm.compute_dtype):
             h = x
             for layer in stack.layers:
                 h = layer(h, kv_valid=kv)
             stack.norm(h)
 
     def packed():
-        with llm_autocast("cpu", cfg.llm.compute_dtype):
+        with llm_autocast(device, cfg.llm.compute_dtype):
             fast_llm(stack, x, kv)
 
     ways_wanted = ways
@@ -104,7 +129,7 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
         for name, (fn, flops) in ways.items():
             if ways_wanted is not None and name not in ways_wanted:
                 continue
-            t = tm.time_calls(fn, repeat, warmup=2)["median_s"]
+            t = tm.time_calls(_synced(fn, device), repeat, warmup=2)["median_s"]
             out[name] = {"ms_p50": t * 1e3, "gflop": flops / 1e9, "gflops_per_s": flops / t / 1e9,
                          "useful_gflops_per_s": useful / t / 1e9}
     return out
@@ -112,9 +137,12 @@ def llm_block_bench(model, cfg, frame_arrays: dict, repeat: int, ways=None) -> d
 
 
 def _latency_fns(model, arrays: dict):
-    """(three-frame clip, one sub-scene with memory) callables at batch `arrays`, eval, no grad."""
+    """(three-frame clip, one sub-scene with memory) callables at batch `arrays`, eval, no grad,
+    on the model's device (each call ends with the device synchronised)."""
     G = arrays["x_key_valid"].shape[0]
-    frames = [to_tensors(frame(arrays, g)) for g in range(G)]
+    device = next(model.parameters()).device
+    frames = [{k: v.to(device) for k, v in to_tensors(frame(arrays, g)).items()}
+              for g in range(G)]
     model.eval()
 
     @torch.no_grad()
@@ -122,6 +150,7 @@ def _latency_fns(model, arrays: dict):
         memory = None
         for i, f in enumerate(frames):
             _, memory = model(f, memory, need_memory=i < len(frames) - 1)
+        synchronize(device)
 
     with torch.no_grad():
         _, memory = model(frames[0], None)
@@ -130,6 +159,7 @@ def _latency_fns(model, arrays: dict):
     @torch.no_grad()
     def step():
         model(frames[g], memory)
+        synchronize(device)
 
     return clip, step
 
@@ -140,8 +170,11 @@ def _latency(model, arrays: dict, repeat: int) -> tuple[float, float]:
 
 
 def paired_latency(model, base_cfg, arrays: dict, repeat: int) -> dict:
-    """pmbench.timing.paired_latency of `model` against a model built from `base_cfg` (seed 0)."""
-    return rp.paired_against(model, base_cfg, arrays, repeat, build_model, _latency_fns)
+    """pmbench.timing.paired_latency of `model` against a model built from `base_cfg` (seed 0),
+    on `model`'s device."""
+    device = next(model.parameters()).device
+    return rp.paired_against(model, base_cfg, arrays, repeat,
+                             lambda c, seed: build_model(c, seed=seed).to(device), _latency_fns)
 
 
 # ONNX Runtime SessionOptions tried by `stream_latency` (name: (export shapes, graph
@@ -297,7 +330,7 @@ def latency_report(cfg, steps: int, threads=None, latency_baseline=None, quick=F
 
 def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
               loader_batches: int = 20, quick: bool = False, threads: int | None = None,
-              latency_baseline=None, latency: bool = False) -> dict:
+              latency_baseline=None, latency: bool = False, device: str = "cpu") -> dict:
     """The bench report (see module doc); every timing in one process. latency: the
     deployment latency report instead (latency_report).
 
@@ -305,11 +338,15 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     latency_baseline: a Config (e.g. realmotion) whose batch-1 latency is timed interleaved
     with the model's (report key "paired_latency").
     quick (tests): times only the LLM path the model uses, a 512^3 matmul and 2 loader batches.
+    device: "cpu", "cuda", "npu" or "auto" (pmtorch.device.select_device).
     """
     from pmbench.malloc import malloc_status
 
+    from .device import select_device
+
     if latency:
         return latency_report(cfg, steps, threads, latency_baseline, quick)
+    dev, _ = select_device(device)       # an absent device is refused before any work
     cfg = rp.bench_config(cfg)
     malloc = malloc_status()   # glibc's defaults unless the caller tuned it
     threads = set_threads(threads)
@@ -317,17 +354,19 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
     t_start = time.time()
     arrays_batch, dataset, source = bb.select_batch(cfg, batch, data, synthetic)
     arrays = model_arrays(arrays_batch)
-    model = build_model(cfg, seed=0)
+    info = DistInfo(device=dev)
+    model = build_model(cfg, seed=0).to(dev)
     fast = rp.uses_fast_llm(cfg)
-    runner = wrap_model(model, DistInfo())
+    runner = wrap_model(model, info)
     opt = make_optimizer(model, cfg.train)
     repeat = max(1, steps)
 
-    train_t = tm.time_calls(lambda: train_step(runner, opt, arrays_batch, cfg), repeat)
+    # train_step returns host floats: each call ends when the device's work has
+    train_t = tm.time_calls(lambda: train_step(runner, opt, arrays_batch, cfg, info), repeat)
     # TorchLoader at data.num_workers (in this process under quick), and the train step fed by
     # it against the resident batch (pmbench.loader.twin_loader)
     own_loader = bl.twin_loader("torch", dataset, cfg, batch, 0 if quick else None,
-                                1 if quick else 2, lambda b: train_step(runner, opt, b, cfg),
+                                1 if quick else 2, lambda b: train_step(runner, opt, b, cfg, info),
                                 arrays_batch, 1 if quick else max(1, repeat // 8),
                                 1 if quick else 2)
     one = {k: v[:, :1] for k, v in arrays.items()}                       # batch 1, first scene
@@ -336,7 +375,8 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
         paired_latency(model, latency_baseline, one, 1 if quick else max(2 * repeat, 10))
     way = "fast_packed" if fast else "model"
     llm = llm_block_bench(model, cfg, frame(arrays, arrays["x_key_valid"].shape[0] - 1),
-                          max(2, repeat // 2), [way] if quick else None) if cfg.llm.enabled else {}
+                          max(2, repeat // 2), [way] if quick else None,
+                          dev) if cfg.llm.enabled else {}
     loader = bb.loader_throughput(dataset, cfg, batch, 2 if quick else loader_batches)
     mm = 512 if quick else 2048
     mm_bf16 = matmul_size(mm, torch.bfloat16)
@@ -349,4 +389,5 @@ def run_bench(cfg, batch: int = 8, steps: int = 8, data=None, synthetic=None,
                           loader=loader, own_loader=own_loader, matmul=matmul,
                           framework=f"torch {torch.__version__}",
                           paired=paired, extra={"compile_note": "torch eager: nothing is compiled",
-                                                "threads": threads, "malloc": malloc})
+                                                "threads": threads, "malloc": malloc,
+                                                "device": str(dev)})

@@ -32,9 +32,11 @@ _THREADS_HELP = ("torch intra-op CPU threads (0: OMP_NUM_THREADS if set, else ev
 
 
 def _extra(name: str, s) -> None:
-    if name in ("train", "eval", "predict", "stream"):
+    if name in ("train", "eval", "predict", "stream", "bench"):
         s.add_argument("--device", default="auto", choices=["auto", "npu", "cuda", "cpu"],
-                       help="where the model runs (default: an NPU, else CUDA, else the CPU)")
+                       help="where the model runs (default: an NPU, else CUDA, else the CPU; "
+                            "bench: its train step, latency and frozen-block timings, not "
+                            "--latency, which times the CPU deployment step)")
     if name in ("train", "eval", "predict", "stream", "bench"):
         s.add_argument("--threads", type=int, default=0, help=_THREADS_HELP)
     if name in ("stream", "export"):

@@ -4,8 +4,8 @@
 #      with the frozen block in bfloat16 (llm.compute_dtype=bfloat16)
 #   2. parity check with JAX on the GPU (float32 matmuls at full precision; pmtorch's side of
 #      parity runs on the CPU), then the same check with JAX on the CPU: both must pass
-#   3. the bench JSON of both twins in bfloat16 (pmjax bench on the GPU; pmtorch bench times the
-#      CPU: it has no --device) and the loader bench
+#   3. the bench JSON of both twins in bfloat16 on the GPU (pmtorch bench --device cuda: its
+#      train step, latency and frozen-block timings) and the loader bench
 # Everything lands in $OUT (default runs/accelerator_check); the last line says PASS or FAIL.
 #
 #   scripts/accelerator_check.sh            on the GPU machine
@@ -116,8 +116,8 @@ EOF
 
 BENCH_SET=(--config tiny --steps 5 --synthetic 8 --set llm.compute_dtype=bfloat16)
 step "pmjax bench (bfloat16)" 150 "${cli[@]}" pmjax bench "${BENCH_SET[@]}" --json "$OUT/bench_jax.json"
-step "pmtorch bench (bfloat16, CPU)" 120 "${cli[@]}" pmtorch bench "${BENCH_SET[@]}" \
-  --json "$OUT/bench_torch.json"
+step "pmtorch bench (bfloat16)" 120 "${cli[@]}" pmtorch bench "${BENCH_SET[@]}" \
+  --device "$TDEV" --json "$OUT/bench_torch.json"
 step "loader bench" 120 "${cli[@]}" pmcore bench loader --data "$OUT/jax_float32/data/processed" \
   --config tiny --workers 2 --epochs 2 --rounds 1 --json "$OUT/bench_loader.json"
 

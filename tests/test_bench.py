@@ -305,6 +305,7 @@ def test_torch_run_bench_tiny():
                   latency_baseline=base)
     _check_report(r, compiled=False)
     _check_loader(r, "torch", samples=2)
+    assert r["device"] == "cpu"              # run_bench's default: the timings ran on the CPU
     assert r["pack_tokens"] and "fast_packed" in r["llm_block"]
     p = r["paired_latency"]
     assert p["config"] == "tiny" and p["pairs"] == 1

@@ -39,6 +39,20 @@ def test_unknown_device_rejected():
         select_device("tpu")
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device is present")
+def test_bench_on_an_absent_device_is_one_line_and_exit_2(tmp_path, capsys):
+    """`pmtorch bench --device cuda` without CUDA: refused before any work (no data written,
+    no model built), one error line naming the flag."""
+    from pmtorch.cli import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--config", "tiny", "--synthetic", "2", "--quick", "--device", "cuda",
+                 "--json", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--device cuda" in err[0] and "Traceback" not in err[0]
+    assert not out.exists()
+
+
 def test_backends():
     assert distributed_backend("cpu") == "gloo"
     assert distributed_backend(torch.device("cuda", 0)) == "nccl"
