@@ -312,9 +312,14 @@ def train_rows(t, j, batch: dict, cfg, tols: dict[str, float],
 
 def run_check(cfg, batch: dict | None = None, *, seed: int = 0, direction: str = "torch2jax",
               weights=None, tols: dict[str, float] | None = None, perturb=None,
-              train: bool = True, precision: str = DEFAULT_PRECISION) -> list[Row]:
+              train: bool = True, precision: str = DEFAULT_PRECISION,
+              torch_device: str = "cpu") -> list[Row]:
     """All rows for `cfg` (made parity-safe). `perturb(t, j)` may alter a twin after conversion
     (before any cast to float64, so every run of the check sees it).
+
+    torch_device: where pmtorch's twin runs ("cpu", "cuda", "npu", "auto": pmtorch.device.
+    select_device); it is built and converted on the CPU, then moved, and its arrays come back
+    to the host for the comparison. JAX runs where JAX_PLATFORMS puts it.
 
     precision "float64": both twins and the batch in float64, every row twin against twin at
     FLOAT64_TOLS. "float32": every row twin against twin at DEFAULT_TOLS except the gradients
@@ -328,7 +333,13 @@ def run_check(cfg, batch: dict | None = None, *, seed: int = 0, direction: str =
 
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+    from pmtorch.device import DeviceError, select_device
+
     torch.set_float32_matmul_precision("highest")
+    try:
+        dev, _ = select_device(torch_device)
+    except DeviceError as e:   # pmtorch's message names its own --device flag
+        raise DeviceError(str(e).replace("--device", "--torch-device")) from None
     cfg = parity_config(cfg)
     tols = dict(tols or {})
     batch = load_batch(cfg, seed=seed) if batch is None else batch
@@ -336,6 +347,7 @@ def run_check(cfg, batch: dict | None = None, *, seed: int = 0, direction: str =
         t, j = build_pair(cfg, seed, direction, weights)
         if perturb is not None:
             perturb(t, j)
+        t = t.to(dev)
     if precision == "float64":
         with precision_scope("float64"):
             t, j = float64_pair(t, j)

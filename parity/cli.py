@@ -106,6 +106,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a tolerance: fnmatch pattern on the row name = value "
                    "(max_pool=value: the float32 max-pool budget)")
     c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--torch-device", default="cpu", choices=["cpu", "cuda", "npu", "auto"],
+                   help="where pmtorch's twin runs (default cpu; JAX runs where JAX_PLATFORMS "
+                   "puts it): with JAX on the same accelerator, the check compares the two "
+                   "accelerator twins")
     c.add_argument("--forward-only", action="store_true",
                    help="compare the forward taps only (skip loss, gradients and the step)")
     c.add_argument("--fast-compile", action="store_true",

@@ -157,6 +157,7 @@ def main_check(args) -> int:
     kw = dict(weights=args.weights, tols=_parse_tols(args.tol), seed=args.seed,
               precision=getattr(args, "precision", check.DEFAULT_PRECISION),
               train=not getattr(args, "forward_only", False), overrides=args.set,
+              torch_device=getattr(args, "torch_device", "cpu"),
               batch_fn=lambda c: check.load_batch(c, args.data, args.synthetic, args.seed))
     if len(names) == 1 and len(directions) == 1:
         s, rows = check_one(names[0], directions[0], width, **kw)

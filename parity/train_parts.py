@@ -31,11 +31,12 @@ def _torch_part(t, arrays, cfg):
 
     t.train()
     t.zero_grad(set_to_none=True)
-    loss, _ = clip_loss(t, {k: torch.from_numpy(np.ascontiguousarray(v))
+    device = next(t.parameters()).device      # the CPU, or --torch-device's
+    loss, _ = clip_loss(t, {k: torch.from_numpy(np.ascontiguousarray(v)).to(device)
                                for k, v in arrays.items()}, cfg)
     loss.backward()
-    grads = {k: (p.grad.detach().numpy().copy() if p.grad is not None
-                 else np.zeros(p.shape, p.detach().numpy().dtype))
+    grads = {k: (p.grad.detach().cpu().numpy().copy() if p.grad is not None
+                 else np.zeros(p.shape, p.detach().cpu().numpy().dtype))
              for k, p in t.named_parameters() if p.requires_grad}
     return float(loss.detach()), grads
 
@@ -127,7 +128,7 @@ def _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row):
     tg = {k: p.grad for k, p in t.named_parameters() if p.requires_grad}
     for path, var in nnx.to_flat_state(grads_state):
         key = by_path[tuple(path)]
-        g = (tg[key].detach().numpy() if tg[key] is not None
+        g = (tg[key].detach().cpu().numpy() if tg[key] is not None
              else np.zeros(var.get_value().shape, var.get_value().dtype))
         var.set_value(jnp.asarray(np.ascontiguousarray(naming._forward(g, table[key].transform))))
     opt = make_optimizer(t, cfg.train)  # epoch-0 learning rate
@@ -144,7 +145,7 @@ def _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row):
             e = table[key]
             got = naming._backward(np.asarray(flat[e.path].get_value()), e.transform)
             n = f"step/{key}"
-            rows.append(compare(n, p.detach().numpy(), got, tol_for(n, "step", tols)))
+            rows.append(compare(n, p.detach().cpu().numpy(), got, tol_for(n, "step", tols)))
     return rows
 
 
@@ -239,6 +240,6 @@ def loss_grads_step(t, j, batch, cfg, tols, compare, tol_for, Row, reference=Non
     for key, e in table.items():
         if e.kind == "buffer" and e.path is not None:
             n = f"bn/{key}"
-            rows.append(compare(n, sd[key].numpy(), np.asarray(flat[e.path].get_value()),
+            rows.append(compare(n, sd[key].cpu().numpy(), np.asarray(flat[e.path].get_value()),
                                 tol_for(n, "bn", tols), metric="rel"))
     return rows + _step_rows(t, j, grads_state, cfg, tols, compare, tol_for, Row)

@@ -2,8 +2,8 @@
 # One-GPU check of both twins, under 8 minutes on a CUDA machine:
 #   1. pmjax and pmtorch train steps on the GPU (tiny preset, 8 synthetic scenes), float32 and
 #      with the frozen block in bfloat16 (llm.compute_dtype=bfloat16)
-#   2. parity check with JAX on the GPU (float32 matmuls at full precision; pmtorch's side of
-#      parity runs on the CPU), then the same check with JAX on the CPU: both must pass
+#   2. parity check with both twins on the GPU (pmtorch --torch-device cuda; JAX float32
+#      matmuls at full precision), then pmtorch on the GPU against JAX on the CPU: both must pass
 #   3. the bench JSON of both twins in bfloat16 on the GPU (pmtorch bench --device cuda: its
 #      train step, latency and frozen-block timings) and the loader bench
 # Everything lands in $OUT (default runs/accelerator_check); the last line says PASS or FAIL.
@@ -101,11 +101,13 @@ for dtype in float32 bfloat16; do
 done
 
 # JAX's float32 matmuls on a GPU default to TF32 inputs: the parity tolerances are float32's
-step "parity check (JAX on $([[ $DRY == 1 ]] && echo cpu || echo gpu))" 150 \
+step "parity check (both twins on $TDEV)" 150 \
   env JAX_DEFAULT_MATMUL_PRECISION=highest \
-  "${cli[@]}" parity check --config tiny --precision float32 --json "$OUT/parity_accel.json"
-step "parity check (JAX on cpu)" 150 env JAX_PLATFORMS=cpu \
-  "${cli[@]}" parity check --config tiny --precision float32 --json "$OUT/parity_cpu.json"
+  "${cli[@]}" parity check --config tiny --precision float32 --torch-device "$TDEV" \
+  --json "$OUT/parity_accel.json"
+step "parity check (pmtorch on $TDEV, JAX on cpu)" 150 env JAX_PLATFORMS=cpu \
+  "${cli[@]}" parity check --config tiny --precision float32 --torch-device "$TDEV" \
+  --json "$OUT/parity_cpu.json"
 step "parity: both reports pass" 30 "$PY" - "$OUT/parity_accel.json" \
   "$OUT/parity_cpu.json" <<'EOF'
 import json, sys

@@ -205,6 +205,19 @@ def test_cli_exit_codes_and_json(tmp_path, capsys):
     assert e.value.code == 2 and "--precision" in capsys.readouterr().err
 
 
+def test_cli_torch_device_absent_is_one_line(capsys):
+    """`--torch-device cuda` without CUDA: one error line naming the flag, exit 2, before
+    any model is built or compiled."""
+    import torch
+
+    if torch.cuda.is_available():
+        pytest.skip("a CUDA device is present")
+    assert main(["check", "--config", "tiny", "--synthetic", "2", "--forward-only",
+                 "--torch-device", "cuda"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--torch-device cuda" in err[0] and "Traceback" not in err[0], err
+
+
 def test_cli_several_presets_both_directions(tmp_path, capsys):
     """Two presets whose CI-width forward is the one test_every_preset_passes compiled (tiny's
     tree): the sweep's lines, JSON and exit codes, without compiles of their own."""
