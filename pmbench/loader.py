@@ -91,7 +91,7 @@ def _rate_of(loader, epochs: int) -> dict:
         for b in loader.epoch(e):
             n += b["x_valid"].shape[1]
             t2 = time.perf_counter()   # at the last batch: not the workers' shut-down after it
-    del b
+    del b   # the last batch's shared-memory block goes before the caller's close()
     return {"samples_per_s": n / (t2 - t1), "first_epoch_s": t1 - t0, "samples": n}
 
 

@@ -33,7 +33,6 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from pmcore.config import Config
 from pmcore.contract import model_arrays
-from pmcore.errors import check_finite_step as _check_finite_step
 from pmcore.rundata import LOG_NAME
 from pmcore.trainspec import (LOSS_PARTS, JsonlLog, ResumePoint, check_finite_eval, finish_log,
                               frames_run, run_epochs)
@@ -253,15 +252,6 @@ COMPILE_NOTE = ("pmjax train: compiling the train step (once per run, or loaded 
                 "--compile-cache); minutes on a small CPU. XLA's 'Very slow compile? If you "
                 "want to file a bug ...' notice after 2 min is a timer, not an error: the "
                 "compile goes on.")
-
-
-def check_finite_step(step: int, metrics: dict, batch: dict) -> None:
-    """Raises NonFiniteError naming the step and the batch's scenario ids when the loss or the
-    gradient norm of a train step is NaN or infinite (pmcore.errors.check_finite_step on the
-    host values)."""
-    values = {k: float(v) for k, v in jax.device_get(
-        {k: metrics[k] for k in ("loss", "grad_norm") if k in metrics}).items()}
-    _check_finite_step(step, values, batch)
 
 
 def _resume(trainer, ck, resume, out, loader, echo) -> ResumePoint:

@@ -26,6 +26,7 @@ import torch
 from pmbench import batches as bb, goals as gl, loader as bl, report as rp, timing as tm
 from pmcore.contract import frame, model_arrays
 
+from .device import synchronize
 from .model import build_model, to_tensors
 from .optim import make_optimizer
 from .fast import fast_llm
@@ -71,15 +72,6 @@ def _llm_input(cfg, frame_arrays: dict, seed: int = 0, device="cpu"):
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(kv.shape + (cfg.llm.hidden_size,), generator=g)
     return x.to(device), torch.from_numpy(kv).to(device)
-
-
-def synchronize(device) -> None:
-    """Waits for the work queued on `device` (CUDA, Ascend NPU); nothing on the CPU."""
-    kind = torch.device(device).type
-    if kind == "cuda":
-        torch.cuda.synchronize(device)
-    elif kind == "npu":
-        torch.npu.synchronize(device)
 
 
 def _synced(fn, device):

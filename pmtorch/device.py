@@ -17,7 +17,8 @@ from pmbench.cpu import warn_bf16
 from pmcore.errors import UserError
 
 __all__ = ["DeviceError", "npu_status", "select_device", "distributed_backend", "llm_autocast",
-           "device_for_rank", "emulated_bf16_warning", "cpu_threads", "set_cpu_threads"]
+           "device_for_rank", "emulated_bf16_warning", "cpu_threads", "set_cpu_threads",
+           "synchronize"]
 
 _NPU_FIX = ("install torch-npu matching torch 2.13 (`pip install 'pangumotion[npu]'`) and source "
             "the CANN toolkit (`source /usr/local/Ascend/ascend-toolkit/set_env.sh`), or pass "
@@ -129,6 +130,15 @@ def select_device(request: str = "auto", local_rank: int | None = None) -> tuple
         return (torch.device("cuda", local_rank),
                 f"device: cuda:{local_rank} (auto; no NPU: {why})")
     return torch.device("cpu"), f"device: cpu (auto; no NPU: {why}; no CUDA)"
+
+
+def synchronize(device) -> None:
+    """Waits for the work queued on `device` (CUDA, Ascend NPU); nothing on the CPU."""
+    kind = torch.device(device).type
+    if kind == "cuda":
+        torch.cuda.synchronize(device)
+    elif kind == "npu":
+        torch.npu.synchronize(device)
 
 
 def distributed_backend(device: torch.device | str) -> str:

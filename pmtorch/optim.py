@@ -7,7 +7,6 @@ RMSNorm weights, the bare type-embedding parameters. Frozen parameters are in no
 
 from __future__ import annotations
 
-import math
 
 import torch
 from torch import nn

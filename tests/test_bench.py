@@ -14,7 +14,6 @@ from pmbench import batches as bb, goals as gl, report as rp, timing as tm
 from pmbench.args import add_bench_arguments
 from pmbench.cpu import cpu_info
 from pmcore.config import load_config
-from pmcore.llm_weights import random_llm_weights
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2_samples"
 # bfloat16 has an 8-bit mantissa (relative rounding 2^-9 per op); through one layer and the

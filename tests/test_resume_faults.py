@@ -233,7 +233,9 @@ def test_jax_checkpoint_of_another_config_names_the_keys(jax_ckpt, tmp_path):
 
 
 def test_jax_nonfinite_step_names_step_and_scenarios():
-    from pmjax.train import check_finite_eval, check_finite_step
+    """The check run_epochs makes on the host values of pmjax's train step (NumPy scalars)."""
+    from pmcore.errors import check_finite_step
+    from pmjax.train import check_finite_eval
 
     batch = {"scenario_id": np.array(["s-a", "s-b"])}
     check_finite_step(3, {"loss": np.float32(1.5), "grad_norm": np.float32(2.0)}, batch)
